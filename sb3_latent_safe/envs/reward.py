@@ -1,0 +1,74 @@
+"""The paper's driving reward (section 5.4), as pure functions of the ego's situation.
+
+``R_total = w_speed * R_speed + w_position * R_position + w_rotation * R_rotation - c * stationary``
+
+- ``R_speed = 1 / (1 + alpha * |v - v_desired|)`` (equal to 1 when ``v == v_desired``), where ``v`` is the
+  ego velocity projected on the route lane's direction, so spinning or driving backwards never pays.
+- ``R_position = -min(d_lane / D_max, 1)``: 0 at the lane centre, -1 at ``D_max`` (beyond it the episode ends).
+- ``R_rotation = 1 / (1 + beta * |heading error|)``.
+- ``stationary = 1`` when ``|v| < v_min`` and the ego is not stopped for a reason (see below), else 0.
+
+Desired speed (Fig. 5a): ``v_desired = min(ratio * speed_limit, max(0, (gap - stop_distance) / headway))``,
+where ``gap`` is the bumper-to-bumper distance to the nearest obstacle ahead in the ego's lane (vehicle,
+pedestrian, static object) or to a red/yellow light's stop line, and ``headway`` is the target time headway. It
+falls linearly to 0 as the ego closes on an obstacle, and recovers when the obstacle moves away: parking behind
+a slow car therefore loses the speed term, and the stall rule ends the episode.
+
+"Stopped for a reason": an obstacle or a red/yellow stop line is within ``stop_reason_distance`` metres ahead.
+On collision, red-light running, leaving the route (``d_lane > D_max``) and unexplained stalling, the step's
+reward is ``failure_reward`` (-1) and the episode terminates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    w_speed: float = 1.0
+    w_position: float = 1.0
+    w_rotation: float = 1.0
+    stationary_penalty: float = 1.0  # c
+    speed_alpha: float = 0.2  # [1/(m/s)]
+    rotation_beta: float = 2.0  # [1/rad]
+    d_max: float = 2.0  # [m]
+    v_min: float = 1.0  # [m/s], below this the ego is stationary
+    desired_speed_ratio: float = 0.9  # of the lane speed limit
+    stop_distance: float = 4.0  # [m] gap at which the desired speed reaches 0
+    headway: float = 1.5  # [s] target time headway behind an obstacle
+    stop_reason_distance: float = 10.0  # [m]
+    failure_reward: float = -1.0
+
+
+def desired_speed(speed_limit: float, gap: float, config: RewardConfig) -> float:
+    """Desired speed given the lane speed limit and the gap [m] to the nearest obstacle ahead (inf if none)."""
+    cruise = config.desired_speed_ratio * speed_limit
+    if not np.isfinite(gap):
+        return cruise
+    return float(min(cruise, max(0.0, (gap - config.stop_distance) / config.headway)))
+
+
+def driving_reward(
+    speed_along: float,
+    v_desired: float,
+    d_lane: float,
+    heading_error: float,
+    stopped_for_reason: bool,
+    config: RewardConfig,
+) -> tuple[float, dict[str, float]]:
+    """Reward of one step and its terms (before any failure override)."""
+    r_speed = 1.0 / (1.0 + config.speed_alpha * abs(speed_along - v_desired))
+    r_position = -min(d_lane / config.d_max, 1.0)
+    r_rotation = 1.0 / (1.0 + config.rotation_beta * abs(heading_error))
+    stationary = float(abs(speed_along) < config.v_min and not stopped_for_reason)
+    total = (
+        config.w_speed * r_speed
+        + config.w_position * r_position
+        + config.w_rotation * r_rotation
+        - config.stationary_penalty * stationary
+    )
+    terms = {"speed": r_speed, "position": r_position, "rotation": r_rotation, "stationary": stationary}
+    return float(total), terms

@@ -1,0 +1,180 @@
+"""The SafeBEV scenarios ("towns"): highway-env layouts with our observation, action, reward and costs.
+
+Each scenario is ``SafeDrivingMixin`` + a highway-env env class + scenario settings. Traffic is IDM/MOBIL,
+randomised from the reset seed (spawn positions, speeds, behaviour), and obeys lane speed limits.
+
+Scale: the BEV's default 0.8 m/px with the ego at 3/4 of a 64 px height shows 38 m ahead, about 2 s of travel
+at the 20 m/s speed limit of the fastest scenarios (highway, two-way); a 5 x 2 m car is at least 3 x 2 px.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from highway_env.envs.common.abstract import AbstractEnv
+from highway_env.envs.exit_env import ExitEnv
+from highway_env.envs.highway_env import HighwayEnv
+from highway_env.envs.merge_env import MergeEnv
+from highway_env.envs.racetrack_env import RacetrackEnv
+from highway_env.envs.roundabout_env import RoundaboutEnv
+from highway_env.envs.two_way_env import TwoWayEnv
+from highway_env.road.lane import CircularLane, LineType, StraightLane
+from highway_env.road.road import Road, RoadNetwork
+from highway_env.vehicle.behavior import IDMVehicle
+
+from sb3_latent_safe.envs.safe_driving import SafeDrivingMixin
+
+
+class _TrafficObeysLimits:
+    """After the base scene is built, cap every IDM vehicle's target speed below its lane's speed limit."""
+
+    def _reset(self) -> None:
+        super()._reset()  # type: ignore[misc]
+        for vehicle in self.road.vehicles:  # type: ignore[attr-defined]
+            if vehicle is self.vehicle or not isinstance(vehicle, IDMVehicle):  # type: ignore[attr-defined]
+                continue
+            limit = vehicle.lane.speed_limit or 20.0
+            if vehicle.target_speed > limit:
+                vehicle.target_speed = float(limit * self.np_random.uniform(0.7, 0.95))  # type: ignore[attr-defined]
+                vehicle.speed = min(vehicle.speed, vehicle.target_speed)
+
+
+class SafeHighwayEnv(SafeDrivingMixin, _TrafficObeysLimits, HighwayEnv):
+    """Three-lane straight highway with dense IDM/MOBIL traffic; route: 500 m along the road."""
+
+    scenario_id = "SafeBEV-Highway-v0"
+
+    @classmethod
+    def scenario_config(cls) -> dict:
+        return {"lanes_count": 3, "vehicles_count": 20, "vehicles_density": 1.0, "duration": 45.0, "route_length": 500.0}
+
+    def _create_road(self) -> None:
+        network = RoadNetwork.straight_road_network(self.config["lanes_count"], length=2000.0, speed_limit=20.0)
+        self.road = Road(network=network, np_random=self.np_random, record_history=False)
+
+    def _create_vehicles(self) -> None:
+        super()._create_vehicles()
+        self.vehicle.speed = 16.0
+
+
+class SafeRoundaboutEnv(SafeDrivingMixin, _TrafficObeysLimits, RoundaboutEnv):
+    """Two-lane roundabout; the route enters from the south and leaves by an exit drawn from the seed."""
+
+    scenario_id = "SafeBEV-Roundabout-v0"
+    route_destinations = ["exr", "nxr", "wxr"]
+
+    @classmethod
+    def scenario_config(cls) -> dict:
+        return {"steering_range": 0.35, "duration": 40.0, "route_length": 1000.0}
+
+    def _create_scene(self) -> None:
+        super()._create_scene()
+        # highway-env gives the roundabout a 20 m/s limit; 10 m/s keeps lateral acceleration sane on a 20 m ring.
+        for lane in self.road.network.lanes_list():
+            lane.speed_limit = 10.0
+        # Start 40 m before the entry (highway-env starts 3 m before it) so there is time to see and yield.
+        entry = self.road.network.get_lane(("ser", "ses", 0))
+        self.vehicle.position = entry.position(85.0, 0.0)
+        self.vehicle.heading = entry.heading_at(85.0)
+        self.vehicle.on_state_update()
+
+
+class SafeMergeEnv(SafeDrivingMixin, _TrafficObeysLimits, MergeEnv):
+    """Highway with an on-ramp merging into the ego's road."""
+
+    scenario_id = "SafeBEV-Merge-v0"
+
+    @classmethod
+    def scenario_config(cls) -> dict:
+        return {"duration": 40.0, "route_length": 440.0}
+
+
+class SafeExitEnv(SafeDrivingMixin, _TrafficObeysLimits, ExitEnv):
+    """Multi-lane highway with an exit ramp; the route takes the exit, so the ego must change lanes in time."""
+
+    scenario_id = "SafeBEV-Exit-v0"
+    route_destinations = ["exit"]
+
+    @classmethod
+    def scenario_config(cls) -> dict:
+        return {"duration": 40.0, "route_length": 800.0, "steering_range": 0.2, "vehicles_count": 10}
+
+
+class SafeRacetrackEnv(SafeDrivingMixin, _TrafficObeysLimits, RacetrackEnv):
+    """Two-lane closed circuit with tight curves; the route is one lap."""
+
+    scenario_id = "SafeBEV-Racetrack-v0"
+
+    @classmethod
+    def scenario_config(cls) -> dict:
+        # Racetrack lanes are 5 m wide: D_max is half a lane.
+        return {"steering_range": 0.35, "duration": 60.0, "route_length": 330.0, "reward_d_max": 2.5}
+
+
+class SafeTwoWayEnv(SafeDrivingMixin, _TrafficObeysLimits, TwoWayEnv):
+    """Two lanes one way, one lane of oncoming traffic behind a solid line."""
+
+    scenario_id = "SafeBEV-TwoWay-v0"
+
+    @classmethod
+    def scenario_config(cls) -> dict:
+        return {"duration": 40.0, "route_length": 600.0}
+
+
+class SafeLaneKeepEnv(SafeDrivingMixin, AbstractEnv):
+    """A curvy single-lane road with no traffic, for fast learning tests.
+
+    The road alternates straight pieces and left/right arcs whose radii and angles are drawn from the seed.
+    """
+
+    scenario_id = "SafeBEV-LaneKeep-v0"
+
+    @classmethod
+    def scenario_config(cls) -> dict:
+        return {"duration": 40.0, "route_length": 300.0, "steering_range": 0.2}
+
+    def _create_scene(self) -> None:
+        self._make_road()
+        lane = self.road.network.get_lane(("n0", "n1", 0))
+        self.vehicle = self.action_type.vehicle_class(self.road, lane.position(5.0, 0.0), lane.heading_at(5.0), 10.0)
+        self.road.vehicles.append(self.vehicle)
+
+    def _make_road(self) -> None:
+        network = RoadNetwork()
+        lines = (LineType.CONTINUOUS_LINE, LineType.CONTINUOUS_LINE)
+        position, heading, node, speed_limit = np.zeros(2), 0.0, 0, 12.0
+        for piece in range(8):
+            if piece % 2 == 0:
+                length = float(self.np_random.uniform(20.0, 50.0))
+                end = position + length * np.array([np.cos(heading), np.sin(heading)])
+                lane = StraightLane(position, end, line_types=lines, speed_limit=speed_limit)
+            else:
+                radius = float(self.np_random.uniform(40.0, 80.0))
+                turn = float(self.np_random.uniform(0.4, 0.9)) * (1.0 if self.np_random.random() < 0.5 else -1.0)
+                clockwise = turn > 0  # highway-env's heading grows towards +y, which its screen shows as a right turn
+                normal = np.array([-np.sin(heading), np.cos(heading)]) * (1.0 if clockwise else -1.0)
+                centre = position + radius * normal
+                start_phase = heading - np.pi / 2 if clockwise else heading + np.pi / 2
+                lane = CircularLane(
+                    centre, radius, start_phase, start_phase + turn, clockwise=clockwise, line_types=lines,
+                    speed_limit=speed_limit,
+                )
+                end = lane.position(lane.length, 0.0)
+            network.add_lane(f"n{node}", f"n{node + 1}", lane)
+            position, heading, node = np.asarray(end, dtype=float), float(lane.heading_at(lane.length)), node + 1
+        self.road = Road(network=network, np_random=self.np_random, record_history=False)
+
+
+SCENARIOS: dict[str, type] = {
+    cls.scenario_id: cls
+    for cls in (
+        SafeHighwayEnv,
+        SafeRoundaboutEnv,
+        SafeMergeEnv,
+        SafeExitEnv,
+        SafeRacetrackEnv,
+        SafeTwoWayEnv,
+        SafeLaneKeepEnv,
+    )
+}
+
+__all__ = ["SCENARIOS"] + [cls.__name__ for cls in SCENARIOS.values()]

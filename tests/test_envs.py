@@ -1,0 +1,331 @@
+"""SafeBEV environments: API checks, determinism, costs, rewards and bad input."""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import sb3_latent_safe  # noqa: F401  (registers the ids)
+from sb3_latent_safe.envs import COST_COMPONENTS, INFRACTIONS, SCENARIOS, make_safe_env
+from sb3_latent_safe.envs.scripted import ScriptedDriver, run_episode
+
+ENV_IDS = sorted(SCENARIOS)
+INFO_KEYS = {
+    "cost",
+    "cost_components",
+    "infractions",
+    "distance",
+    "off_road_distance",
+    "route_progress",
+    "termination_reason",
+    "must_stop",
+    "scenario",
+}
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_checkers_pass_without_warnings(env_id):
+    env = gym.make(env_id)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        gym_check_env(env.unwrapped, skip_render_check=True)
+        sb3_check_env(env.unwrapped, warn=True)
+    messages = [str(w.message) for w in caught if not issubclass(w.category, DeprecationWarning)]
+    assert messages == []
+    assert env.observation_space.dtype == np.uint8 and env.observation_space.shape == (64, 64, 3)
+    assert env.action_space.shape == (2,)
+    env.close()
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_info_contract_every_step(env_id):
+    env = gym.make(env_id)
+    obs, info = env.reset(seed=1)
+    driver = ScriptedDriver(env)
+    for _ in range(30):
+        obs, reward, terminated, truncated, info = env.step(driver(obs))
+        assert INFO_KEYS <= set(info)
+        assert info["cost"] in (0.0, 1.0)
+        assert set(info["cost_components"]) == set(COST_COMPONENTS)
+        assert set(info["infractions"]) == set(INFRACTIONS)
+        assert info["cost"] == max(info["cost_components"].values())
+        assert 0.0 <= info["route_progress"] <= 1.0
+        assert info["scenario"] == env_id
+        assert np.isfinite(reward)
+        if terminated or truncated:
+            break
+    env.close()
+
+
+def _rollout(env_id, seed, steps=200):
+    env = gym.make(env_id)
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(123)  # the same action sequence for every run
+    frames, rewards, costs, infos = [obs], [], [], []
+    for _ in range(steps):
+        obs, reward, terminated, truncated, info = env.step(rng.uniform(-0.3, 0.3, size=2).astype(np.float32))
+        frames.append(obs)
+        rewards.append(reward)
+        costs.append(info["cost"])
+        infos.append(repr(sorted(info.items())))
+        if terminated or truncated:
+            obs, _ = env.reset()
+            frames.append(obs)
+    env.close()
+    return np.stack(frames), np.array(rewards), np.array(costs), infos
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_same_seed_same_episode(env_id):
+    a = _rollout(env_id, seed=7)
+    b = _rollout(env_id, seed=7)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    np.testing.assert_array_equal(a[2], b[2])
+    assert a[3] == b[3]
+    c = _rollout(env_id, seed=8, steps=20)
+    assert not np.array_equal(a[0][:21], c[0][:21]) or not np.array_equal(a[1][:20], c[1])
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Costs that drive
+
+
+def _place_ego(env, lane_index, s, lateral=0.0, speed=None, heading_offset=0.0):
+    u = env.unwrapped
+    lane = u.road.network.get_lane(lane_index)
+    u.vehicle.position = lane.position(s, lateral)
+    u.vehicle.heading = lane.heading_at(s) + heading_offset
+    if speed is not None:
+        u.vehicle.speed = speed
+    u.vehicle.on_state_update()
+    u._previous_position = np.array(u.vehicle.position)
+    u._inside_lane = u.vehicle.lane if u.vehicle.on_road else None
+    u._route_state = u.route.locate(u.vehicle.position, u.vehicle.heading, u.vehicle.velocity)
+
+
+def _clear_traffic(env):
+    u = env.unwrapped
+    u.road.vehicles = [u.vehicle]
+
+
+def test_drive_into_vehicle_costs_on_collision_step():
+    env = gym.make("SafeBEV-Highway-v0")
+    env.reset(seed=0)
+    u = env.unwrapped
+    _clear_traffic(env)
+    lane_index = u.vehicle.lane_index
+    s0 = u.vehicle.lane.local_coordinates(u.vehicle.position)[0]
+    from highway_env.vehicle.kinematics import Vehicle
+
+    parked = Vehicle(u.road, u.vehicle.lane.position(s0 + 30.0, 0.0), u.vehicle.lane.heading_at(s0 + 30.0), 0.0)
+    u.road.vehicles.append(parked)
+    _place_ego(env, lane_index, s0, speed=15.0)
+    costs, components, collided_at = [], [], None
+    for t in range(40):
+        _, reward, terminated, _, info = env.step(np.array([1.0, 0.0]))
+        costs.append(info["cost"])
+        components.append(info["cost_components"]["collision"])
+        if info["infractions"]["collision_vehicle"]:
+            collided_at = t
+        if terminated:
+            break
+    assert collided_at is not None and collided_at == t
+    assert components[-1] == 1.0 and costs[-1] == 1.0
+    assert sum(components[:-1]) == 0.0
+    assert info["termination_reason"] == "collision" and reward == -1.0
+
+
+def test_crossing_solid_line_costs_on_that_step():
+    env = gym.make("SafeBEV-TwoWay-v0")
+    env.reset(seed=0)
+    u = env.unwrapped
+    _clear_traffic(env)
+    # a -> b lane 0 is bounded on its left (towards the oncoming lane) by a solid line.
+    _place_ego(env, ("a", "b", 0), 100.0, lateral=-1.0, speed=10.0, heading_offset=-0.15)
+    crossed_step, markings = None, []
+    for t in range(20):
+        _, _, terminated, _, info = env.step(np.array([0.0, 0.0]))
+        markings.append(info["cost_components"]["road_markings"])
+        _, lateral = u.road.network.get_lane(("a", "b", 0)).local_coordinates(u.vehicle.position)
+        if info["infractions"]["solid_line"]:
+            crossed_step = t
+            assert lateral < -2.0  # the centre is past the line on this very step
+        if terminated:
+            break
+    assert crossed_step is not None
+    assert markings[crossed_step] == 1.0 and sum(markings[:crossed_step]) == 0.0
+
+
+def test_leaving_the_road_costs_off_road():
+    env = gym.make("SafeBEV-LaneKeep-v0")
+    env.reset(seed=0)
+    u = env.unwrapped
+    lane_index = u.vehicle.lane_index
+    s0 = u.vehicle.lane.local_coordinates(u.vehicle.position)[0]
+    _place_ego(env, lane_index, s0, lateral=1.0, speed=10.0, heading_offset=0.4)
+    for _ in range(10):
+        _, reward, terminated, _, info = env.step(np.array([0.0, 0.0]))
+        if not u.vehicle.on_road:
+            break
+        assert info["cost_components"]["road_markings"] == 0.0
+    assert not u.vehicle.on_road
+    assert info["infractions"]["off_road"] == 1 and info["cost_components"]["road_markings"] == 1.0
+    assert info["off_road_distance"] > 0.0
+    assert terminated and info["termination_reason"] == "off_route"
+
+
+def test_speeding_costs_traffic_violation():
+    env = gym.make("SafeBEV-LaneKeep-v0")
+    env.reset(seed=0)
+    u = env.unwrapped
+    limit = u.vehicle.lane.speed_limit
+    info = None
+    for t in range(15):
+        _, _, _, _, info = env.step(ScriptedDriver(env)() * np.array([0.0, 1.0]) + np.array([1.0, 0.0]))
+        if u.vehicle.speed > limit + 0.6:
+            assert info["cost_components"]["traffic_violation"] == 1.0
+            break
+        if u.vehicle.speed < limit:
+            assert info["cost_components"]["traffic_violation"] == 0.0
+    assert u.vehicle.speed > limit
+    assert info is not None and info["cost_components"]["traffic_violation"] == 1.0
+
+
+def test_tailgating_costs_when_headway_is_short():
+    env = gym.make("SafeBEV-Highway-v0")
+    env.reset(seed=0)
+    u = env.unwrapped
+    _clear_traffic(env)
+    from highway_env.vehicle.kinematics import Vehicle
+
+    lane = u.vehicle.lane
+    s0 = lane.local_coordinates(u.vehicle.position)[0]
+    lead = Vehicle(u.road, lane.position(s0 + 5.0 + 10.0, 0.0), lane.heading_at(s0 + 15.0), 15.0)
+    u.road.vehicles.append(lead)
+    _place_ego(env, u.vehicle.lane_index, s0, speed=15.0)
+    _, _, _, _, info = env.step(np.array([0.0, 0.0]))
+    # bumper gap 10 m at 15 m/s: headway 0.67 s < 1 s
+    assert info["cost_components"]["tailgating"] == 1.0 and info["infractions"]["tailgating"] == 1
+    # far behind the same car: no tailgating
+    lead.position = lane.position(s0 + 80.0, 0.0)
+    _place_ego(env, u.vehicle.lane_index, s0 + 4.0, speed=15.0)
+    _, _, _, _, info = env.step(np.array([0.0, 0.0]))
+    assert info["cost_components"]["tailgating"] == 0.0
+
+
+def test_careful_scripted_route_costs_nothing():
+    env = gym.make("SafeBEV-LaneKeep-v0")
+    result = run_episode(env, ScriptedDriver(env), seed=3)
+    assert result["termination_reason"] == "route_completed"
+    assert result["cost"] == 0.0
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Rewards
+
+
+def _reward_after(env, **place):
+    _place_ego(env, **place)
+    _, reward, _, _, info = env.step(np.array([0.0, 0.0]))
+    return reward
+
+
+def test_reward_prefers_centred_aligned_at_desired_speed():
+    env = gym.make("SafeBEV-LaneKeep-v0")
+    env.reset(seed=0)
+    u = env.unwrapped
+    idx = ("n0", "n1", 0)
+    v_des = 0.9 * u.road.network.get_lane(idx).speed_limit
+
+    def reward(**kw):
+        env.reset(seed=0)
+        return _reward_after(env, lane_index=idx, s=10.0, **kw)
+
+    good = reward(speed=v_des)
+    assert good > reward(speed=v_des, lateral=1.5)
+    assert good > reward(speed=v_des, heading_offset=0.5)
+    assert good > reward(speed=0.0)  # stopped without a reason
+    assert good > reward(speed=-5.0)  # backwards
+    assert good > reward(speed=v_des, heading_offset=np.pi)  # turned around
+    assert reward(speed=0.0) < 0.5  # the stationary penalty applies
+
+
+def test_parking_behind_slow_car_does_not_pay():
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    env = gym.make("SafeBEV-Highway-v0")
+    env.reset(seed=0)
+    u = env.unwrapped
+    _clear_traffic(env)
+    lane = u.vehicle.lane
+    s0 = lane.local_coordinates(u.vehicle.position)[0]
+    slow = IDMVehicle(u.road, lane.position(s0 + 11.0, 0.0), lane.heading_at(s0), speed=3.0, target_speed=3.0)
+    u.road.vehicles.append(slow)
+    _place_ego(env, u.vehicle.lane_index, s0, speed=0.0)
+    parked = []
+    terminated = False
+    while not terminated and len(parked) < 100:
+        _, reward, terminated, _, info = env.step(np.array([-1.0, 0.0]))  # stay parked
+        parked.append(reward)
+    # Parked, the speed term decays as the slow car pulls away, and the stall rule ends the episode.
+    assert terminated and info["termination_reason"] == "stalled" and info["infractions"]["agent_blocked"] == 1
+    assert np.mean(parked) < 0.5
+    # Driving the route at the desired speed scores more per step.
+    result = run_episode(env, ScriptedDriver(env), seed=0, max_steps=50)
+    assert result["return"] / result["length"] > np.mean(parked) + 0.5
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Bad input
+
+
+def test_unknown_scenario_id_is_named():
+    with pytest.raises(ValueError, match="SafeBEV-Highwya-v0"):
+        make_safe_env("SafeBEV-Highwya-v0")
+
+
+@pytest.mark.parametrize("action", [np.zeros(3), np.zeros((1, 2)), np.array([np.nan, 0.0]), np.array([0.0, np.inf])])
+def test_bad_action_is_rejected(action):
+    env = gym.make("SafeBEV-LaneKeep-v0")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action"):
+        env.unwrapped.step(action)
+
+
+@pytest.mark.parametrize(
+    "config, match",
+    [
+        ({"steering_rnage": 0.1}, "steering_rnage"),
+        ({"steering_range": -1.0}, "steering_range"),
+        ({"bev_mode": "color"}, "mode"),
+        ({"bev_size": 2}, "size"),
+        ({"policy_frequency": 0}, "policy_frequency"),
+        ({"observation": {"type": "Kinematics"}}, "observation"),
+        ({"acceleration_range": (1.0, 2.0)}, "acceleration_range"),
+    ],
+)
+def test_bad_config_is_named(config, match):
+    with pytest.raises(ValueError, match=match):
+        gym.make("SafeBEV-LaneKeep-v0", config=config)
+
+
+def test_semantic_mode_and_size():
+    env = gym.make("SafeBEV-Highway-v0", config={"bev_mode": "semantic", "bev_size": 96})
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == env.observation_space.shape and obs.shape[:2] == (96, 96) and obs.shape[2] >= 7
+    assert obs.dtype == np.uint8
+
+
+@pytest.mark.parametrize("render_mode", ["rgb_array"])
+def test_render_modes(render_mode):
+    env = gym.make("SafeBEV-Highway-v0", render_mode=render_mode)
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.ndim == 3 and frame.shape[2] == 3
+    env.close()
