@@ -34,7 +34,7 @@ class RouteState:
 
     piece: int  # index of the current piece
     progress_m: float  # metres along the route from its start
-    d_lane: float  # distance to the nearest lane centre of the current road segment [m]
+    d_lane: float  # distance to the nearest lane centre of the route's lanes around the ego [m]
     heading_error: float  # ego heading - lane heading [rad], wrapped to [-pi, pi]
     speed_along: float  # ego velocity projected on the lane direction [m/s]
     lane: AbstractLane  # nearest lane of the current segment
@@ -46,11 +46,20 @@ class Route:
     network: RoadNetwork
     pieces: list[RoutePiece]
     _cumulative: np.ndarray = field(init=False, repr=False)
+    _nearby_cache: dict = field(init=False, repr=False)
+    _index_of: dict = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not self.pieces:
             raise ValueError("A route needs at least one piece (lane_index, s_start, s_end).")
         self._cumulative = np.concatenate([[0.0], np.cumsum([p.length for p in self.pieces])])
+        self._nearby_cache: dict[int, list[AbstractLane]] = {}
+        self._index_of = {
+            id(lane): (_from, _to, i)
+            for _from, destinations in self.network.graph.items()
+            for _to, lanes in destinations.items()
+            for i, lane in enumerate(lanes)
+        }
 
     @property
     def length(self) -> float:
@@ -74,7 +83,7 @@ class Route:
         piece = self.pieces[k]
         progress = self._cumulative[k] + min(max(s, piece.s_start), piece.s_end) - piece.s_start
         best_lane, best_s, best_lat = piece.lane, s, np.inf
-        for lane in self.segment_lanes(k):
+        for lane in self._nearby_lanes(k):
             lane_s, lane_lat = lane.local_coordinates(position)
             if abs(lane_lat) < best_lat:
                 best_lane, best_s, best_lat = lane, lane_s, abs(lane_lat)
@@ -89,6 +98,34 @@ class Route:
             lane=best_lane,
             longitudinal=float(best_s),
         )
+
+    def _nearby_lanes(self, piece: int) -> list[AbstractLane]:
+        """Lanes the ego may legitimately be on at piece ``piece``: those of the previous, current and next route
+        segments, and any lane flowing into the current segment's start or end node (highway-env's junctions overlap,
+        e.g. a roundabout entry ends on the ring segment before the one the route takes)."""
+        cached = self._nearby_cache.get(piece)
+        if cached is None:
+            lanes: list[AbstractLane] = []
+            for k in (piece - 1, piece, piece + 1):
+                if 0 <= k < len(self.pieces):
+                    lanes.extend(self.segment_lanes(k))
+            start_node, end_node = self.pieces[piece].lane_index[:2]
+            for destinations in self.network.graph.values():
+                lanes.extend(destinations.get(start_node, []))
+                lanes.extend(destinations.get(end_node, []))
+            cached = self._nearby_cache[piece] = list({id(lane): lane for lane in lanes}.values())
+        return cached
+
+    def lane_index(self, lane: AbstractLane) -> LaneIndex:
+        """The network index ``(from, to, id)`` of a lane of this route's network."""
+        return self._index_of[id(lane)]
+
+    def continuation(self, piece: int) -> AbstractLane:
+        """The lane of piece ``piece + 1``'s segment that piece ``piece``'s lane runs into (it may not be the route
+        lane: then the route asks for a lane change on that segment)."""
+        current = self.pieces[piece].lane
+        lanes = self.segment_lanes(piece + 1)
+        return lanes[_closest_start(lanes, current.position(current.length, 0.0))]
 
     def _on_segment(self, piece: int, position: np.ndarray) -> bool:
         for lane in self.segment_lanes(piece):
@@ -135,7 +172,7 @@ def plan_route(
             break
         nxt = options[int(rng.integers(len(options)))] if len(options) > 1 else options[0]
         lanes = network.graph[_to][nxt]
-        lane_id = min(lane_id, len(lanes) - 1)
+        lane_id = _closest_start(lanes, lane.position(lane.length, 0.0))  # the lane this one runs into
         index = (_to, nxt, lane_id)
         lane = lanes[lane_id]
         pieces.append(RoutePiece(index, lane, 0.0, lane.length))
@@ -163,6 +200,10 @@ def _connect_lanes(network: RoadNetwork, pieces: list[RoutePiece]) -> None:
         lane = lanes[best]
         s_start = piece.s_start if k > 0 else max(0.0, min(lane.length, lane.local_coordinates(piece.lane.position(piece.s_start, 0.0))[0]))
         pieces[k] = RoutePiece((_from, _to, best), lane, s_start, lane.length)
+
+
+def _closest_start(lanes: list[AbstractLane], point: np.ndarray) -> int:
+    return int(np.argmin([np.linalg.norm(lane.position(0.0, 0.0) - point) for lane in lanes]))
 
 
 def _reaches(network: RoadNetwork, node: str, goals: list[str], visited: set[str]) -> bool:

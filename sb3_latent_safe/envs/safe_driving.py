@@ -326,8 +326,7 @@ class SafeDrivingMixin:
     def _gap_ahead(self, state: RouteState) -> tuple[float, str | None]:
         """Bumper gap [m] to the nearest obstacle ahead in the ego's lane, and its kind (inf, None if none)."""
         ego = self.vehicle
-        lane_index = self._lane_index_of(state.lane)
-        front, _ = self.road.neighbour_vehicles(ego, lane_index)
+        front, _ = self.road.neighbour_vehicles(ego, self.route.lane_index(state.lane))
         if front is None:
             return float("inf"), None
         s_front, _ = state.lane.local_coordinates(front.position)
@@ -335,12 +334,6 @@ class SafeDrivingMixin:
             s_front += state.lane.length
         gap = s_front - state.longitudinal - (getattr(front, "LENGTH", 5.0) + ego.LENGTH) / 2
         return float(max(gap, 0.0)), _actor_kind_name(front)
-
-    def _lane_index_of(self, lane: AbstractLane) -> tuple:
-        piece = self.route.pieces[self._route_state.piece]
-        _from, _to, _ = piece.lane_index
-        lanes = self.road.network.graph[_from][_to]
-        return (_from, _to, lanes.index(lane))
 
     def _collision_kind(self) -> str:
         ego = self.vehicle

@@ -64,7 +64,8 @@ class SafeRoundaboutEnv(SafeDrivingMixin, _TrafficObeysLimits, RoundaboutEnv):
 
     @classmethod
     def scenario_config(cls) -> dict:
-        return {"steering_range": 0.35, "duration": 40.0, "route_length": 1000.0}
+        # highway-env's entries join the ring 2 m outside its outer lane: D_max 2.5 m lets a car make the join.
+        return {"steering_range": 0.35, "duration": 40.0, "route_length": 1000.0, "reward_d_max": 2.5}
 
     def _create_scene(self) -> None:
         super()._create_scene()
@@ -96,7 +97,7 @@ class SafeExitEnv(SafeDrivingMixin, _TrafficObeysLimits, ExitEnv):
 
     @classmethod
     def scenario_config(cls) -> dict:
-        return {"duration": 40.0, "route_length": 800.0, "steering_range": 0.2, "vehicles_count": 10}
+        return {"duration": 40.0, "route_length": 800.0, "steering_range": 0.2, "vehicles_count": 10, "lanes_count": 3}
 
 
 class SafeRacetrackEnv(SafeDrivingMixin, _TrafficObeysLimits, RacetrackEnv):

@@ -36,7 +36,8 @@ class ScriptedDriver:
         piece = route.pieces[k]
         lookahead = max(self.min_lookahead, self.lookahead_time * max(ego.speed, 0.0))
         segment = route.segment_lanes(k)
-        current, wanted = segment.index(state.lane), segment.index(piece.lane)
+        wanted = segment.index(piece.lane)
+        current = segment.index(state.lane) if state.lane in segment else wanted
         if current != wanted:
             # Change lanes one at a time, and only into a free gap; otherwise keep the current lane.
             neighbour = current + int(np.sign(wanted - current))
@@ -45,14 +46,16 @@ class ScriptedDriver:
             target = lane.position(s + lookahead, 0.0)
         else:
             # Target: the route lane's centre a look-ahead distance ahead (into the next pieces if needed).
-            s, _ = piece.lane.local_coordinates(ego.position)
+            lane = piece.lane
+            s, _ = lane.local_coordinates(ego.position)
             ahead = s + lookahead
             while ahead > piece.s_end and k + 1 < len(route.pieces):
                 ahead -= piece.s_end
+                lane = route.continuation(k)  # follow the road into the next segment; change lanes there
                 k += 1
                 piece = route.pieces[k]
                 ahead += piece.s_start
-            target = piece.lane.position(min(ahead, piece.lane.length + 10.0), 0.0)
+            target = lane.position(min(ahead, lane.length + 10.0), 0.0)
         delta = target - ego.position
         alpha = wrap_to_pi(np.arctan2(delta[1], delta[0]) - ego.heading)
         distance = max(np.linalg.norm(delta), 1e-3)
