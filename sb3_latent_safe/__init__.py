@@ -1,5 +1,9 @@
-"""sb3-latent-safe: safe model-based RL for autonomous driving on Stable-Baselines3."""
+"""sb3-latent-safe: safe model-based RL for autonomous driving on Stable-Baselines3.
 
+Importing the package registers the ``SafeBEV-*`` gymnasium ids.
+"""
+
+from sb3_latent_safe import envs  # noqa: F401  (registers the SafeBEV-* ids)
 from sb3_latent_safe.version import __version__
 
-__all__ = ["__version__"]
+__all__ = ["__version__", "envs"]

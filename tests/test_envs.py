@@ -271,7 +271,7 @@ def test_parking_behind_slow_car_does_not_pay():
     parked = []
     terminated = False
     while not terminated and len(parked) < 100:
-        _, reward, terminated, _, info = env.step(np.array([-1.0, 0.0]))  # stay parked
+        _, reward, terminated, _, info = env.step(np.array([0.0, 0.0]))  # stay parked (speed 0, no throttle)
         parked.append(reward)
     # Parked, the speed term decays as the slow car pulls away, and the stall rule ends the episode.
     assert terminated and info["termination_reason"] == "stalled" and info["infractions"]["agent_blocked"] == 1

@@ -6,7 +6,8 @@
   ego velocity projected on the route lane's direction, so spinning or driving backwards never pays.
 - ``R_position = -min(d_lane / D_max, 1)``: 0 at the lane centre, -1 at ``D_max`` (beyond it the episode ends).
 - ``R_rotation = 1 / (1 + beta * |heading error|)``.
-- ``stationary = 1`` when ``|v| < v_min`` and the ego is not stopped for a reason (see below), else 0.
+- ``stationary = 1`` when ``v < v_min`` (signed: reversing counts) and the ego is not stopped for a reason
+  (see below), else 0.
 
 Desired speed (Fig. 5a): ``v_desired = min(ratio * speed_limit, max(0, (gap - stop_distance) / headway))``,
 where ``gap`` is the bumper-to-bumper distance to the nearest obstacle ahead in the ego's lane (vehicle,
@@ -63,7 +64,8 @@ def driving_reward(
     r_speed = 1.0 / (1.0 + config.speed_alpha * abs(speed_along - v_desired))
     r_position = -min(d_lane / config.d_max, 1.0)
     r_rotation = 1.0 / (1.0 + config.rotation_beta * abs(heading_error))
-    stationary = float(abs(speed_along) < config.v_min and not stopped_for_reason)
+    # Signed speed, as in the paper (R_stationary = 0 only if v > v_min): reversing is penalised like standing.
+    stationary = float(speed_along < config.v_min and not stopped_for_reason)
     total = (
         config.w_speed * r_speed
         + config.w_position * r_position

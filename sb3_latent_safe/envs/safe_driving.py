@@ -44,9 +44,9 @@ SAFE_DRIVING_DEFAULTS: dict[str, Any] = {
     "bev_ego_row_fraction": 0.75,  # ego at 3/4 of the height: it sees mostly ahead
     "bev_mode": "rgb",  # "rgb" (H, W, 3) or "semantic" (one channel per layer)
     "steering_range": 0.15,  # [rad], action[1] = +-1 maps to +-steering_range
-    "acceleration_range": (-5.0, 3.0),  # [m/s^2], action[0] = -1 / +1
+    "acceleration_range": (-4.0, 4.0),  # [m/s^2], action[0] = -1 / +1; symmetric so that action 0 coasts
     "policy_frequency": 5,  # [Hz]
-    "simulation_frequency": 15,  # [Hz]
+    "simulation_frequency": 10,  # [Hz], 2 substeps per action: highway-env's IDM/MOBIL traffic dominates step time
     "duration": 60.0,  # [s] time limit (truncation)
     "route_length": 400.0,  # [m]
     "initial_speed_ratio": 0.8,  # the ego starts at most at this fraction of its lane's speed limit
@@ -277,7 +277,7 @@ class SafeDrivingMixin:
         speed_limit = state.lane.speed_limit if state.lane.speed_limit is not None else 20.0
         v_desired = desired_speed(speed_limit, gap, rc)
         stopped_for_reason = gap <= rc.stop_reason_distance
-        stationary = abs(state.speed_along) < rc.v_min
+        stationary = state.speed_along < rc.v_min  # signed: reversing does not reset the stall clock
         self._stall_steps = self._stall_steps + 1 if (stationary and not stopped_for_reason) else 0
         stalled = self._stall_steps >= int(round(self.config["stall_time"] * self.config["policy_frequency"]))
 

@@ -45,7 +45,7 @@ class SafeHighwayEnv(SafeDrivingMixin, _TrafficObeysLimits, HighwayEnv):
 
     @classmethod
     def scenario_config(cls) -> dict:
-        return {"lanes_count": 3, "vehicles_count": 20, "vehicles_density": 1.0, "duration": 45.0, "route_length": 500.0}
+        return {"lanes_count": 3, "vehicles_count": 15, "vehicles_density": 1.0, "duration": 45.0, "route_length": 500.0}
 
     def _create_road(self) -> None:
         network = RoadNetwork.straight_road_network(self.config["lanes_count"], length=2000.0, speed_limit=20.0)
@@ -118,7 +118,7 @@ class SafeTwoWayEnv(SafeDrivingMixin, _TrafficObeysLimits, TwoWayEnv):
 
     @classmethod
     def scenario_config(cls) -> dict:
-        return {"duration": 40.0, "route_length": 600.0}
+        return {"duration": 45.0, "route_length": 600.0}
 
 
 class SafeLaneKeepEnv(SafeDrivingMixin, AbstractEnv):
