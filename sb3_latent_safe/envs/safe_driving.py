@@ -290,7 +290,7 @@ class SafeDrivingMixin:
             red_light=False,
             crossed_solid_line=self._crossed_solid_line(on_road),
             off_road=not on_road,
-            tailgating=self._tailgating(state, cc),
+            tailgating=_tailgating(state.speed_along, gap, lead_kind, cc),
             agent_blocked=stalled,
             route_deviation=off_route and on_road,
         )
@@ -361,13 +361,6 @@ class SafeDrivingMixin:
             self._inside_lane = current
         return bool(crossed)
 
-    def _tailgating(self, state: RouteState, cc: CostConfig) -> bool:
-        speed = state.speed_along
-        if speed <= cc.tailgating_min_speed:
-            return False
-        gap, kind = self._gap_ahead(state)
-        return kind == "vehicle" and gap / speed < cc.tailgating_headway
-
     # ----------------------------------------------------------------------------------------------------
     # highway-env hooks
     def _reward(self, action: np.ndarray) -> float:
@@ -410,6 +403,11 @@ class SafeDrivingMixin:
         else:
             actors, kinds = np.zeros((0, 5)), np.zeros((0,), dtype=np.int64)
         return rasteriser.render(ego.position, ego.heading, ego.LENGTH, ego.WIDTH, actors, kinds, None)
+
+
+def _tailgating(speed: float, gap: float, lead_kind: str | None, cc: CostConfig) -> bool:
+    """Time headway to a lead vehicle below the threshold, while driving faster than the minimum speed."""
+    return lead_kind == "vehicle" and speed > cc.tailgating_min_speed and gap / speed < cc.tailgating_headway
 
 
 _ACTOR_CODES = {"vehicle": ACTOR_VEHICLE, "pedestrian": ACTOR_PEDESTRIAN, "static": ACTOR_OBSTACLE}
