@@ -322,10 +322,15 @@ def test_semantic_mode_and_size():
     assert obs.dtype == np.uint8
 
 
-@pytest.mark.parametrize("render_mode", ["rgb_array"])
-def test_render_modes(render_mode):
-    env = gym.make("SafeBEV-Highway-v0", render_mode=render_mode)
+def test_render_modes(monkeypatch):
+    env = gym.make("SafeBEV-Highway-v0", render_mode="rgb_array")
     env.reset(seed=0)
     frame = env.render()
-    assert frame.ndim == 3 and frame.shape[2] == 3
+    assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8
+    env.close()
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")  # a window without a screen
+    env = gym.make("SafeBEV-Highway-v0", render_mode="human")
+    env.reset(seed=0)
+    env.step(np.zeros(2))
+    assert env.render() is None and env.unwrapped.viewer is not None
     env.close()

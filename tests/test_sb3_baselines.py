@@ -17,10 +17,11 @@ TINY_CNN = {"net_arch": [32], "features_extractor_kwargs": {"features_dim": 32}}
 @pytest.mark.parametrize("env_id", ENV_IDS)
 def test_stock_ppo_cnn_runs(env_id):
     env = VecFrameStack(make_cost_vec_env(env_id, n_envs=1, seed=0), n_stack=4)
-    model = PPO("CnnPolicy", env, n_steps=128, batch_size=64, n_epochs=1, policy_kwargs=TINY_CNN, seed=0)
-    model.learn(256, callback=EpisodeCostCallback())
-    assert model.num_timesteps >= 256
-    assert "rollout/cost_rate" in model.logger.name_to_value or model.logger.name_to_value == {}
+    model = PPO("CnnPolicy", env, n_steps=100, batch_size=50, n_epochs=1, policy_kwargs=TINY_CNN, seed=0)
+    callback = EpisodeCostCallback()
+    model.learn(200, callback=callback)
+    assert model.num_timesteps >= 200
+    assert callback.total_steps == model.num_timesteps  # every step's info["cost"] was read
     env.close()
 
 
@@ -28,9 +29,10 @@ def test_stock_ppo_cnn_runs(env_id):
 def test_stock_sac_cnn_runs(env_id):
     env = VecFrameStack(make_cost_vec_env(env_id, n_envs=1, seed=0), n_stack=4)
     model = SAC(
-        "CnnPolicy", env, buffer_size=10_000, learning_starts=100, batch_size=32, policy_kwargs=TINY_CNN, seed=0
+        "CnnPolicy", env, buffer_size=10_000, learning_starts=180, batch_size=16, policy_kwargs=TINY_CNN, seed=0
     )
-    model.learn(200, callback=EpisodeCostCallback())
-    assert model.num_timesteps == 200
+    callback = EpisodeCostCallback()
+    model.learn(200, callback=callback)
+    assert model.num_timesteps == 200 and callback.total_steps == 200
     assert model.replay_buffer.size() == 200
     env.close()
