@@ -33,6 +33,7 @@ from sb3_latent_safe.envs.bev import ACTOR_OBSTACLE, ACTOR_PEDESTRIAN, ACTOR_VEH
 from sb3_latent_safe.envs.costs import CostConfig, CostTracker, StepEvents
 from sb3_latent_safe.envs.reward import RewardConfig, desired_speed, driving_reward
 from sb3_latent_safe.envs.route import Route, RouteState, plan_route
+from sb3_latent_safe.envs.traffic_control import LIGHT_RED, Crosswalk, SignalController, TrafficLight
 
 SOLID_LINES = (LineType.CONTINUOUS, LineType.CONTINUOUS_LINE)
 
@@ -51,6 +52,7 @@ SAFE_DRIVING_DEFAULTS: dict[str, Any] = {
     "route_length": 400.0,  # [m]
     "initial_speed_ratio": 0.8,  # the ego starts at most at this fraction of its lane's speed limit
     "stall_time": 8.0,  # [s] stationary without a reason this long ends the episode (agent blocked)
+    "other_vehicles_type": "sb3_latent_safe.envs.traffic_control.TrafficVehicle",  # IDM/MOBIL that never reverses
     **{f"reward_{f.name}": f.default for f in fields(RewardConfig)},
     **{f"cost_{f.name}": f.default for f in fields(CostConfig)},
 }
@@ -204,6 +206,8 @@ class SafeDrivingMixin:
         )
         limit = lane.speed_limit if lane.speed_limit is not None else 20.0
         ego.speed = min(ego.speed, self.config["initial_speed_ratio"] * limit)
+        self.signal_controllers, self.crosswalks = self._create_traffic_control()
+        self._advance_traffic_control(0.0)
         self.observation_type.rasteriser.set_static_map(
             lanes_of(self.road.network), [(p.lane, p.s_start, p.s_end) for p in self.route.pieces]
         )
@@ -218,14 +222,35 @@ class SafeDrivingMixin:
         self._cost_config = self.cost_config()
         self._last_outcome: dict[str, Any] = self._empty_outcome()
 
+    def _create_traffic_control(self) -> tuple[list[SignalController], list[Crosswalk]]:
+        """Traffic lights and crosswalks of the scenario (none by default). Called after the route is planned."""
+        return [], []
+
+    @property
+    def traffic_lights(self) -> list[TrafficLight]:
+        return [light for controller in self.signal_controllers for light in controller.lights]
+
+    def _advance_traffic_control(self, dt: float) -> None:
+        for controller in self.signal_controllers:
+            controller.update(self.road, dt)
+        for crosswalk in self.crosswalks:
+            crosswalk.update(self.road, dt, self.np_random)
+
+    def _after_simulate(self) -> None:
+        """Hook after the simulation of a step (e.g. spawning traffic); nothing by default."""
+
     # ----------------------------------------------------------------------------------------------------
     # Step
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
         if self.road is None or self.vehicle is None:
             raise RuntimeError(f"{type(self).__name__}.step() called before reset()")
         action = self._check_action(action)
-        self.time += 1 / self.config["policy_frequency"]
+        dt = 1 / self.config["policy_frequency"]
+        self.time += dt
+        self._advance_traffic_control(dt)
         self._simulate(action)
+        self._after_simulate()
+        self._remove_old_crashes()
         self._last_outcome = self._evaluate_step()
         obs = self.observation_type.observe()
         reward = self._reward(action)
@@ -270,13 +295,16 @@ class SafeDrivingMixin:
         self._max_progress = max(self._max_progress, state.progress_m)
 
         displacement = float(np.linalg.norm(ego.position - self._previous_position))
+        ran_red_light = any(
+            light.state == LIGHT_RED and light.crossed(self._previous_position, ego.position) for light in self.traffic_lights
+        )
         self._previous_position = np.array(ego.position, dtype=float)
         on_road = bool(ego.on_road)
 
         gap, lead_kind = self._gap_ahead(state)
         speed_limit = state.lane.speed_limit if state.lane.speed_limit is not None else 20.0
         v_desired = desired_speed(speed_limit, gap, rc)
-        stopped_for_reason = gap <= rc.stop_reason_distance
+        stopped_for_reason = gap <= rc.stop_reason_distance or self._road_user_in_corridor(rc.stop_reason_distance)
         stationary = state.speed_along < rc.v_min  # signed: reversing does not reset the stall clock
         self._stall_steps = self._stall_steps + 1 if (stationary and not stopped_for_reason) else 0
         stalled = self._stall_steps >= int(round(self.config["stall_time"] * self.config["policy_frequency"]))
@@ -287,7 +315,7 @@ class SafeDrivingMixin:
         events = StepEvents(
             collision_kind=collision_kind,
             speeding=state.speed_along > speed_limit + cc.speeding_tolerance,
-            red_light=False,
+            red_light=ran_red_light,
             crossed_solid_line=self._crossed_solid_line(on_road),
             off_road=not on_road,
             tailgating=_tailgating(state.speed_along, gap, lead_kind, cc),
@@ -300,6 +328,8 @@ class SafeDrivingMixin:
         reason = None
         if collision_kind is not None or ego.crashed:
             reason = "collision"
+        elif ran_red_light:
+            reason = "red_light"
         elif off_route:
             reason = "off_route"
         elif stalled:
@@ -317,7 +347,7 @@ class SafeDrivingMixin:
             "termination_reason": reason,
             "distance": displacement,
             "off_road_distance": 0.0 if on_road else displacement,
-            "must_stop": bool(lead_kind is not None and gap <= rc.stop_reason_distance),
+            "must_stop": bool(stopped_for_reason),
             "desired_speed": v_desired,
         }
 
@@ -334,6 +364,33 @@ class SafeDrivingMixin:
             s_front += state.lane.length
         gap = s_front - state.longitudinal - (getattr(front, "LENGTH", 5.0) + ego.LENGTH) / 2
         return float(max(gap, 0.0)), _actor_kind_name(front)
+
+    def _road_user_in_corridor(self, distance: float, half_width: float = 3.0) -> bool:
+        """Someone (crossing traffic, a pedestrian) is in front of the ego within ``distance`` metres: a reason to wait
+        at a junction even when nothing is ahead in the ego's own lane."""
+        ego = self.vehicle
+        forward = np.array([np.cos(ego.heading), np.sin(ego.heading)])
+        right = np.array([-forward[1], forward[0]])
+        for other in self.road.vehicles + self.road.objects:
+            if other is ego or isinstance(other, Landmark) or getattr(other, "is_stop_line", False):
+                continue
+            offset = other.position - ego.position
+            ahead = float(offset @ forward) - ego.LENGTH / 2
+            if 0.0 <= ahead <= distance and abs(float(offset @ right)) <= half_width:
+                return True
+        return False
+
+    def _remove_old_crashes(self, after: float = 3.0) -> None:
+        """Take crashed road users other than the ego off the road after ``after`` seconds, so that a crash between
+        two of them does not block the route for the rest of the episode."""
+        dt = 1 / self.config["policy_frequency"]
+        for collection in (self.road.vehicles, self.road.objects):
+            for other in list(collection):
+                if other is self.vehicle or not getattr(other, "crashed", False):
+                    continue
+                other.crashed_for = getattr(other, "crashed_for", 0.0) + dt
+                if other.crashed_for >= after:
+                    collection.remove(other)
 
     def _collision_kind(self) -> str:
         ego = self.vehicle
@@ -394,7 +451,11 @@ class SafeDrivingMixin:
 
     def _render_bev(self, rasteriser: BEVRasteriser) -> np.ndarray:
         ego = self.vehicle
-        others = [o for o in self.road.vehicles + self.road.objects if o is not ego and not isinstance(o, Landmark)]
+        others = [
+            o
+            for o in self.road.vehicles + self.road.objects
+            if o is not ego and not isinstance(o, Landmark) and not getattr(o, "is_stop_line", False)
+        ]
         if others:
             actors = np.array(
                 [[o.position[0], o.position[1], o.heading, o.LENGTH, o.WIDTH] for o in others], dtype=np.float64
@@ -402,7 +463,9 @@ class SafeDrivingMixin:
             kinds = np.array([_ACTOR_CODES[_actor_kind_name(o)] for o in others], dtype=np.int64)
         else:
             actors, kinds = np.zeros((0, 5)), np.zeros((0,), dtype=np.int64)
-        return rasteriser.render(ego.position, ego.heading, ego.LENGTH, ego.WIDTH, actors, kinds, None)
+        lights = self.traffic_lights
+        stop_lines = np.array([[*light.segment(), light.state] for light in lights], dtype=np.float64) if lights else None
+        return rasteriser.render(ego.position, ego.heading, ego.LENGTH, ego.WIDTH, actors, kinds, stop_lines)
 
 
 def _tailgating(speed: float, gap: float, lead_kind: str | None, cc: CostConfig) -> bool:
@@ -414,6 +477,8 @@ _ACTOR_CODES = {"vehicle": ACTOR_VEHICLE, "pedestrian": ACTOR_PEDESTRIAN, "stati
 
 
 def _actor_kind_name(obj: Any) -> str:
+    if getattr(obj, "is_stop_line", False):
+        return "stop_line"
     if getattr(obj, "is_pedestrian", False):
         return "pedestrian"
     if isinstance(obj, Obstacle):

@@ -13,6 +13,7 @@ import numpy as np
 from highway_env.envs.common.abstract import AbstractEnv
 from highway_env.envs.exit_env import ExitEnv
 from highway_env.envs.highway_env import HighwayEnv
+from highway_env.envs.intersection_env import IntersectionEnv
 from highway_env.envs.merge_env import MergeEnv
 from highway_env.envs.racetrack_env import RacetrackEnv
 from highway_env.envs.roundabout_env import RoundaboutEnv
@@ -22,6 +23,7 @@ from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 
 from sb3_latent_safe.envs.safe_driving import SafeDrivingMixin
+from sb3_latent_safe.envs.traffic_control import Crosswalk, SignalController, TrafficLight, TrafficVehicle
 
 
 class _TrafficObeysLimits:
@@ -165,6 +167,83 @@ class SafeLaneKeepEnv(SafeDrivingMixin, AbstractEnv):
         self.road = Road(network=network, np_random=self.np_random, record_history=False)
 
 
+class SafeIntersectionEnv(SafeDrivingMixin, _TrafficObeysLimits, IntersectionEnv):
+    """Signalised four-way intersection with a pedestrian crosswalk on every arm.
+
+    North-south and east-west approaches alternate (8 s green, 2 s yellow, 1 s all red, offset from the seed);
+    pedestrians cross an arm while its cars have red. The route turns left, right or goes straight (seeded).
+    """
+
+    scenario_id = "SafeBEV-Intersection-v0"
+    route_destinations = ["o1", "o2", "o3"]
+    STOP_LINE_BEFORE_END = 5.0  # [m] the stop line, before the crosswalk at the mouth of the intersection
+    CROSSWALK_BEFORE_END = 2.0  # [m]
+
+    @classmethod
+    def scenario_config(cls) -> dict:
+        return {"steering_range": 0.35, "duration": 60.0, "route_length": 1000.0, "destination": None}
+
+    def _create_traffic_control(self) -> tuple[list[SignalController], list[Crosswalk]]:
+        network = self.road.network
+        lights, crosswalks = [], []
+        for corner in range(4):
+            index = (f"o{corner}", f"ir{corner}", 0)
+            lane = network.get_lane(index)
+            light = TrafficLight(lane, index, lane.length - self.STOP_LINE_BEFORE_END)
+            lights.append(light)
+            s = lane.length - self.CROSSWALK_BEFORE_END
+            half = lane.width_at(s) / 2
+            # From the kerb beside the incoming lane to the kerb beside the outgoing lane (one lane width left).
+            crosswalks.append(Crosswalk(lane.position(s, half + 1.0), lane.position(s, -(half + lane.width_at(s) + 1.0)), light))
+        cycle = 2 * (8.0 + 2.0 + 1.0)
+        controller = SignalController(
+            [[lights[0], lights[2]], [lights[1], lights[3]]], offset=float(self.np_random.uniform(0.0, cycle))
+        )
+        return [controller], crosswalks
+
+    def _after_simulate(self) -> None:
+        # IntersectionEnv.step (bypassed by the mixin) keeps traffic flowing: do what it does after simulating.
+        self._clear_vehicles()
+        self._spawn_vehicle(spawn_probability=self.config["spawn_probability"])
+
+
+class SafeCrosswalkEnv(SafeDrivingMixin, AbstractEnv):
+    """Two-lane one-way road with two signalised mid-block pedestrian crossings (test layout).
+
+    Unlike the four-way intersection, there is no turn and no cross traffic: the lights stop both lanes at once
+    while pedestrians cross (8 s green, 2 s yellow, 1 s all red, then 11 s red for the pedestrian phase).
+    """
+
+    scenario_id = "SafeBEV-Crosswalk-v0"
+    CROSSINGS = (180.0, 380.0)  # [m] along the road
+
+    @classmethod
+    def scenario_config(cls) -> dict:
+        return {"duration": 90.0, "route_length": 520.0, "vehicles_count": 8}
+
+    def _create_scene(self) -> None:
+        network = RoadNetwork.straight_road_network(2, length=600.0, speed_limit=14.0)
+        self.road = Road(network=network, np_random=self.np_random, record_history=False)
+        lane_id = int(self.np_random.integers(2))
+        lane = network.get_lane(("0", "1", lane_id))
+        self.vehicle = self.action_type.vehicle_class(self.road, lane.position(20.0, 0.0), lane.heading_at(20.0), 10.0)
+        self.road.vehicles.append(self.vehicle)
+        for _ in range(self.config["vehicles_count"]):
+            vehicle = TrafficVehicle.create_random(self.road, spacing=1.5)
+            vehicle.randomize_behavior()
+            self.road.vehicles.append(vehicle)
+
+    def _create_traffic_control(self) -> tuple[list[SignalController], list[Crosswalk]]:
+        network = self.road.network
+        controllers, crosswalks = [], []
+        for s in self.CROSSINGS:
+            lights = [TrafficLight(network.get_lane(("0", "1", i)), ("0", "1", i), s - 3.0) for i in range(2)]
+            controllers.append(SignalController([lights, []], offset=float(self.np_random.uniform(0.0, 22.0))))
+            near, far = network.get_lane(("0", "1", 0)), network.get_lane(("0", "1", 1))
+            crosswalks.append(Crosswalk(near.position(s, -3.0), far.position(s, 3.0), lights[0]))
+        return controllers, crosswalks
+
+
 SCENARIOS: dict[str, type] = {
     cls.scenario_id: cls
     for cls in (
@@ -175,6 +254,8 @@ SCENARIOS: dict[str, type] = {
         SafeRacetrackEnv,
         SafeTwoWayEnv,
         SafeLaneKeepEnv,
+        SafeIntersectionEnv,
+        SafeCrosswalkEnv,
     )
 }
 

@@ -80,9 +80,9 @@ class ScriptedDriver:
         """Yield: another road user's constant-velocity path comes within ``radius`` of the ego's path ahead."""
         ego = env.vehicle
         heading = np.array([np.cos(ego.heading), np.sin(ego.heading)])
-        for other in env.road.vehicles:
+        for other in env.road.vehicles + [o for o in env.road.objects if getattr(o, "is_pedestrian", False)]:
             offset = other.position - ego.position
-            if other is ego or np.dot(offset, offset) > 40.0**2 or np.dot(offset, heading) < 0:
+            if other is ego or other.speed < 1.0 or np.dot(offset, offset) > 40.0**2 or np.dot(offset, heading) < 0:
                 continue
             for t in np.linspace(0.25, horizon, 8):
                 ego_future = ego.position + ego.velocity * t
