@@ -11,10 +11,9 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import sb3_latent_safe  # noqa: F401  (registers the ids)
-from sb3_latent_safe.envs import COST_COMPONENTS, INFRACTIONS, SCENARIOS, make_safe_env
+from sb3_latent_safe.envs import COST_COMPONENTS, ENV_IDS, INFRACTIONS, MIXES, make_safe_env
 from sb3_latent_safe.envs.scripted import ScriptedDriver, run_episode
 
-ENV_IDS = sorted(SCENARIOS)
 INFO_KEYS = {
     "cost",
     "cost_components",
@@ -55,7 +54,7 @@ def test_info_contract_every_step(env_id):
         assert set(info["infractions"]) == set(INFRACTIONS)
         assert info["cost"] == max(info["cost_components"].values())
         assert 0.0 <= info["route_progress"] <= 1.0
-        assert info["scenario"] == env_id
+        assert info["scenario"] in MIXES.get(env_id, (env_id,))
         assert np.isfinite(reward)
         if terminated or truncated:
             break

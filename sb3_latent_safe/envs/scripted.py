@@ -29,6 +29,7 @@ class ScriptedDriver:
 
     def __call__(self, obs: np.ndarray | None = None) -> np.ndarray:
         env = self.env.unwrapped
+        env = getattr(env, "current_env", env)  # a ScenarioMix drives its current scenario
         ego = env.vehicle
         state = env._route_state
         route = env.route
