@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import warnings
 
 import gymnasium as gym
@@ -321,15 +324,24 @@ def test_semantic_mode_and_size():
     assert obs.dtype == np.uint8
 
 
-def test_render_modes(monkeypatch):
+def test_render_rgb_array_shows_the_road():
     env = gym.make("SafeBEV-Highway-v0", render_mode="rgb_array")
     env.reset(seed=0)
     frame = env.render()
     assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8
+    assert frame.mean() > 10  # not a blank surface
     env.close()
-    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")  # a window without a screen
-    env = gym.make("SafeBEV-Highway-v0", render_mode="human")
-    env.reset(seed=0)
-    env.step(np.zeros(2))
-    assert env.render() is None and env.unwrapped.viewer is not None
-    env.close()
+
+
+def test_render_human_opens_a_window():
+    # In a child process: SDL's dummy video driver (a window without a screen) must not leak into the
+    # offscreen rgb_array rendering of the other tests, which it turns black.
+    code = (
+        "import gymnasium as gym, numpy as np, sb3_latent_safe\n"
+        "env = gym.make('SafeBEV-Highway-v0', render_mode='human'); env.reset(seed=0); env.step(np.zeros(2))\n"
+        "assert env.render() is None and env.unwrapped.viewer is not None and not env.unwrapped.viewer.offscreen\n"
+        "env.close(); print('ok')\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], env={**os.environ, "SDL_VIDEODRIVER": "dummy"},
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0 and result.stdout.strip().endswith("ok"), result.stderr[-2000:]

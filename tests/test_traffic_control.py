@@ -203,3 +203,18 @@ def test_factory_rejects_unknown_ids_and_classes():
         make_safe_highway_env("no-such-env-v0")
     with pytest.raises(TypeError, match="AbstractEnv"):
         make_safe_highway_env(dict)
+
+
+def test_record_writes_bev_beside_debug_view(tmp_path):
+    from sb3_latent_safe.record import record
+
+    out = str(tmp_path / "episode.gif")
+    summary = record("SafeBEV-Crosswalk-v0", "scripted", out, seed=0, max_steps=12)
+    import imageio.v2 as imageio
+
+    frames = imageio.mimread(out)
+    assert len(frames) == summary["frames"] == 13
+    height, width = frames[0].shape[:2]
+    bev_width = (height // 64) * 64
+    assert width > bev_width  # the debug view is beside the BEV
+    assert frames[5][:, :bev_width].mean() > 5 and frames[5][:, bev_width:].mean() > 5  # neither half is blank

@@ -1,0 +1,541 @@
+"""LatentSWPPO / LatentPPO: learning runs, save/load, the barrier's gradient paths, imagination timing, arguments."""
+
+import io
+from collections import defaultdict
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.logger import KVWriter, Logger
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+import sb3_latent_safe  # noqa: F401  (registers the ids)
+from sb3_latent_safe import LatentPPO, LatentSWPPO
+from sb3_latent_safe.common.barrier import BARRIER_TERMS, BarrierNetwork, barrier_loss
+from sb3_latent_safe.common.imagination_buffer import ImaginationBuffer, ImaginationBufferSamples
+from sb3_latent_safe.common.monitor import make_cost_vec_env
+from sb3_latent_safe.common.world_model import LOSS_TERMS, RSSMState
+from sb3_latent_safe.latent_swppo import BEVPolicy
+
+#: tiny networks and batches: a learn() of a few hundred steps takes seconds on one core
+TINY_WM = dict(
+    encoder_channels=(8, 16, 32),
+    kernel_size=3,
+    belief_size=32,
+    state_size=8,
+    rssm_hidden_size=32,
+    head_hidden_size=32,
+    head_layers=1,
+)
+TINY = dict(
+    n_steps=64,
+    batch_size=64,
+    n_epochs=1,
+    imagination_horizon=4,
+    collect_interval=2,
+    sequence_batch_size=4,
+    chunk_length=8,
+    seed_steps=64,
+    seed_episodes=0,
+    buffer_size=2_000,
+    world_model_kwargs=TINY_WM,
+    policy_kwargs=dict(net_arch=[32]),
+    barrier_kwargs=dict(net_arch=[32]),
+    device="cpu",
+)
+SMALL_FRAMES = {"bev_size": 32}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    # Tiny networks gain nothing from intra-op threads, and on a loaded 2-core machine they lose a lot.
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
+def lanekeep(n_envs: int = 1, seed: int = 0, config: dict | None = None, vec_env_cls=None):
+    return make_cost_vec_env(
+        "SafeBEV-LaneKeep-v0",
+        n_envs=n_envs,
+        seed=seed,
+        env_kwargs=dict(config=config or SMALL_FRAMES),
+        vec_env_cls=vec_env_cls,
+    )
+
+
+class KeyRecorder(KVWriter):
+    """Keeps every dump of the logger (SB3 clears ``name_to_value`` at each dump)."""
+
+    def __init__(self):
+        self.dumps: list[dict] = []
+
+    def write(self, key_values: dict, key_excluded: dict, step: int = 0) -> None:
+        self.dumps.append(dict(key_values))
+
+    def close(self) -> None:
+        pass
+
+    @property
+    def keys(self) -> set[str]:
+        return {key for dump in self.dumps for key in dump}
+
+
+def recorded(model) -> KeyRecorder:
+    recorder = KeyRecorder()
+    model.set_logger(Logger(folder=None, output_formats=[recorder]))
+    return recorder
+
+
+@pytest.fixture(scope="module")
+def trained_lanekeep():
+    """A LatentSWPPO trained for 512 steps on LaneKeep (32 px frames), shared by the tests that only read it."""
+    th.manual_seed(0)
+    model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **TINY)
+    model.recorder = recorded(model)
+    model.learn(512)
+    return model
+
+
+# ----- learning runs ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "algo, env_id, config",
+    [
+        (LatentSWPPO, "SafeBEV-Highway-v0", {}),  # 64 px frames, the default
+        (LatentSWPPO, "SafeBEV-Roundabout-v0", SMALL_FRAMES),
+        (LatentPPO, "SafeBEV-Highway-v0", SMALL_FRAMES),
+    ],
+)
+def test_learn_runs_on_training_scenarios(algo, env_id, config):
+    env = make_cost_vec_env(env_id, n_envs=1, seed=0, env_kwargs=dict(config=config))
+    model = algo("BEVPolicy", env, seed=0, **TINY)
+    model.learn(256)
+    assert model.num_timesteps == 256
+    assert model.replay_buffer.size() >= 256  # every step (plus the first frames of episodes) is in the buffer
+    assert model._n_updates > 0
+    env.close()
+
+
+def test_learn_logs_every_group(trained_lanekeep):
+    logged = trained_lanekeep.recorder.keys
+    # rollout/: SB3's episode stats and the cost beside them (a CostMonitor is in make_cost_vec_env)
+    for key in ("rollout/ep_rew_mean", "rollout/ep_cost_mean", "rollout/cost_rate"):
+        assert key in logged, key
+    for term in LOSS_TERMS:
+        assert f"world_model/{term}_loss" in logged, term
+    for term in BARRIER_TERMS:
+        assert f"safety/{term}_term" in logged, term
+    for key in ("unsafe_fraction", "safe_violation_rate", "unsafe_violation_rate", "derivative_violation_rate"):
+        assert f"safety/{key}" in logged, key
+    for key in ("approx_kl", "clip_fraction", "explained_variance", "entropy_loss", "imagined_return", "real_return"):
+        assert f"train/{key}" in logged, key
+    last = trained_lanekeep.recorder.dumps[-1]
+    assert last["train/return_gap"] == pytest.approx(last["train/imagined_return"] - last["train/real_return"])
+    assert 0.0 <= last["safety/unsafe_fraction"] <= 1.0
+
+
+def test_single_gym_env_gets_a_cost_monitor():
+    model = LatentSWPPO("BEVPolicy", gym.make("SafeBEV-LaneKeep-v0", config=SMALL_FRAMES), seed=0, **TINY)
+    recorder = recorded(model)
+    model.learn(128)  # random seed-phase driving ends episodes within a few dozen steps
+    assert len(model.ep_info_buffer) > 0 and all("c" in episode for episode in model.ep_info_buffer)
+    assert "rollout/ep_cost_mean" in recorder.keys
+
+
+def test_subproc_vec_env_with_two_envs():
+    env = lanekeep(n_envs=2, vec_env_cls=SubprocVecEnv)
+    model = LatentSWPPO("BEVPolicy", env, seed=0, **TINY)
+    model.learn(256)
+    assert model.num_timesteps == 256
+    assert (model.replay_buffer.steps_per_env >= 128).all()  # each env writes its own column
+    assert model._latent.belief.shape[0] == 2 and model._n_updates > 0
+    # the two envs run different episodes: their filtered latent states differ
+    assert not th.allclose(model._latent.belief[0], model._latent.belief[1])
+    env.close()
+
+
+def test_evaluate_policy_carries_the_latent_state(trained_lanekeep):
+    env = DummyVecEnv([lambda: gym.make("SafeBEV-LaneKeep-v0", config=SMALL_FRAMES)] * 2)
+    mean_reward, _ = evaluate_policy(trained_lanekeep, env, n_eval_episodes=2, deterministic=True)
+    assert np.isfinite(mean_reward)
+    env.close()
+
+
+def test_predict_state_and_episode_start(trained_lanekeep):
+    model = trained_lanekeep
+    env = gym.make("SafeBEV-LaneKeep-v0", config=SMALL_FRAMES)
+    obs, _ = env.reset(seed=3)
+    first, state = model.predict(obs, deterministic=True)
+    assert first.shape == (2,) and len(state) == 3 and state[0].shape == (1, TINY_WM["belief_size"])
+    for _ in range(5):
+        obs, *_ = env.step(first)
+        action, state = model.predict(obs, state=state, episode_start=np.zeros(1, bool), deterministic=True)
+    fresh, _ = model.predict(obs, deterministic=True)
+    restarted, _ = model.predict(obs, state=state, episode_start=np.ones(1, bool), deterministic=True)
+    np.testing.assert_array_equal(restarted, fresh)  # an episode start discards the carried state
+    # the carried state matters: the same frame gives another action after five steps of history
+    assert not np.allclose(action, fresh)
+    vec_actions, _ = model.predict(obs[None].repeat(3, 0), deterministic=True)  # a batch of 3 channel-last frames
+    assert vec_actions.shape == (3, 2) and np.allclose(vec_actions, fresh)
+
+
+# ----- save / load -----------------------------------------------------------------------------------------------
+
+
+def _optimizer_states_equal(a: th.optim.Optimizer, b: th.optim.Optimizer) -> None:
+    state_a, state_b = a.state_dict(), b.state_dict()
+    assert state_a["param_groups"] == state_b["param_groups"]
+    assert state_a["state"].keys() == state_b["state"].keys() and len(state_a["state"]) > 0
+    for key in state_a["state"]:
+        for name, value in state_a["state"][key].items():
+            th.testing.assert_close(value, state_b["state"][key][name], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("algo", [LatentSWPPO, LatentPPO])
+def test_save_load_exact_without_env(tmp_path, algo):
+    model = algo("BEVPolicy", lanekeep(), seed=0, **TINY)
+    model.learn(256)
+    model.save(tmp_path / "model.zip")
+    loaded = algo.load(tmp_path / "model.zip", device="cpu")  # no env
+    assert type(loaded) is algo and loaded.get_env() is None
+    # every network: world model, barrier, actor, critic
+    original, restored = model.policy.state_dict(), loaded.policy.state_dict()
+    assert original.keys() == restored.keys()
+    assert any(k.startswith("world_model.") for k in original) and any(k.startswith("barrier.") for k in original)
+    for key in original:
+        th.testing.assert_close(original[key], restored[key], rtol=0, atol=0)
+    # every optimizer
+    for name in ("optimizer", "world_model_optimizer", "barrier_optimizer"):
+        _optimizer_states_equal(getattr(model.policy, name), getattr(loaded.policy, name))
+    # the hyperparameters of Algorithm 1 come back
+    for name in ("imagination_horizon", "collect_interval", "sequence_batch_size", "chunk_length", "barrier_coef", "eta"):
+        assert getattr(loaded, name) == getattr(model, name)
+    # the same deterministic actions along an episode
+    env = gym.make("SafeBEV-LaneKeep-v0", config=SMALL_FRAMES)
+    obs, _ = env.reset(seed=5)
+    states = [None, None]
+    for _ in range(10):
+        a, states[0] = model.predict(obs, state=states[0], deterministic=True)
+        b, states[1] = loaded.predict(obs, state=states[1], deterministic=True)
+        np.testing.assert_array_equal(a, b)
+        obs, *_ = env.step(a)
+    # and training goes on with a new env
+    loaded.set_env(lanekeep(seed=1))
+    loaded.learn(128)
+    assert loaded.num_timesteps == 128
+
+
+def test_load_of_the_other_class_is_refused(tmp_path, trained_lanekeep):
+    trained_lanekeep.save(tmp_path / "swppo.zip")
+    with pytest.raises(ValueError, match="barrier_coef must be 0"):
+        LatentPPO.load(tmp_path / "swppo.zip", device="cpu")
+
+
+def test_load_checks_spaces(tmp_path, trained_lanekeep):
+    trained_lanekeep.save(tmp_path / "model.zip")
+    wrong_frames = lanekeep(config={"bev_size": 64})
+    with pytest.raises(ValueError, match="Observation spaces do not match"):
+        LatentSWPPO.load(tmp_path / "model.zip", env=wrong_frames, device="cpu")
+    with pytest.raises(ValueError, match="Observation spaces do not match"):
+        trained_lanekeep.set_env(wrong_frames)
+
+
+def test_replay_buffer_round_trip(tmp_path, trained_lanekeep):
+    model = trained_lanekeep
+    path = tmp_path / "replay.npz"
+    model.save_replay_buffer(path)
+    model.save(tmp_path / "model.zip")
+    loaded = LatentSWPPO.load(tmp_path / "model.zip", env=lanekeep(), device="cpu")
+    assert loaded.replay_buffer.size() == 0  # not in the zip
+    loaded.load_replay_buffer(path)
+    for name in ("observations", "actions", "rewards", "costs", "is_first", "is_terminal", "pos", "full"):
+        np.testing.assert_array_equal(getattr(loaded.replay_buffer, name), getattr(model.replay_buffer, name))
+    other = LatentSWPPO("BEVPolicy", lanekeep(n_envs=2), seed=0, **TINY)
+    with pytest.raises(ValueError, match="n_envs"):
+        other.load_replay_buffer(path)
+    buffer = io.BytesIO()
+    model.save_replay_buffer(buffer)
+    buffer.seek(0)
+    loaded.load_replay_buffer(buffer)
+    assert loaded.replay_buffer.size() == model.replay_buffer.size()
+
+
+# ----- imagination -----------------------------------------------------------------------------------------------
+
+
+def test_imagination_rows_follow_the_timing_diagram(trained_lanekeep):
+    model = trained_lanekeep
+    world_model = model.policy.world_model
+    batch = model.replay_buffer.sample(model.sequence_batch_size, model.chunk_length)
+    with th.no_grad():
+        posterior = world_model.compute_loss(batch).posterior
+    model._imagine(posterior.detach(), batch)
+    buf = model.imagination_buffer
+    horizon, n_starts = buf.buffer_size, buf.n_envs
+    assert (horizon, n_starts) == (model.imagination_horizon, model.sequence_batch_size * model.chunk_length)
+    obs = th.as_tensor(buf.observations)  # (H, N, F): z_0 .. z_{H-1}
+    # row 0 holds the posterior start states themselves
+    th.testing.assert_close(obs[0], world_model.features(posterior).reshape(n_starts, -1))
+    with th.no_grad():
+        # row k's reward, cost and continuation are the heads on z_{k+1}, the next row's state
+        th.testing.assert_close(th.as_tensor(buf.rewards[:-1]), world_model.reward(obs[1:]), rtol=1e-5, atol=1e-5)
+        th.testing.assert_close(th.as_tensor(buf.costs[:-1]), world_model.cost_probability(obs[1:]), rtol=1e-5, atol=1e-5)
+        cont = world_model.continuation_probability(obs)
+        th.testing.assert_close(th.as_tensor(buf.continuation[:-1]), cont[1:], rtol=1e-5, atol=1e-5)
+        # weights: z_k is still inside the episode, the product of the continuations of z_0 .. z_k
+        th.testing.assert_close(th.as_tensor(buf.weights), th.cumprod(cont, 0), rtol=1e-5, atol=1e-5)
+        # log-probs and values are the current policy's on those rows
+        values = model.policy.predict_values(obs.flatten(0, 1)).reshape(horizon, n_starts)
+        th.testing.assert_close(th.as_tensor(buf.values), values, rtol=1e-5, atol=1e-5)
+        log_prob = model.policy.get_distribution(obs.flatten(0, 1)).log_prob(th.as_tensor(buf.actions).flatten(0, 1))
+        th.testing.assert_close(th.as_tensor(buf.log_probs), log_prob.reshape(horizon, n_starts), rtol=1e-4, atol=1e-4)
+
+
+def test_imagination_buffer_gae_with_continuation():
+    from gymnasium import spaces
+
+    horizon, n = 4, 3
+    rng = np.random.default_rng(0)
+    latent = spaces.Box(-np.inf, np.inf, (5,), np.float32)
+    buf = ImaginationBuffer(horizon, latent, spaces.Box(-1, 1, (2,), np.float32), "cpu", gae_lambda=0.9, gamma=0.95, n_envs=n)
+    rewards, values = rng.normal(size=(horizon, n)), rng.normal(size=(horizon, n))
+    cont = np.ones((horizon, n))
+    cont[1, 1] = 0.0  # start 1 terminates on arriving at z_2
+    cont[:, 2] = 0.5
+    last = rng.normal(size=n)
+    buf.store(
+        th.zeros(horizon, n, 5), th.zeros(horizon, n, 2), th.zeros(horizon, n), values, rewards, th.zeros(horizon, n), cont, th.ones(horizon, n)
+    )
+    buf.compute_returns_and_advantage(th.as_tensor(last))
+    expected = np.zeros((horizon, n))
+    for i in range(n):
+        advantage = 0.0
+        for k in reversed(range(horizon)):
+            next_value = last[i] if k == horizon - 1 else values[k + 1, i]
+            delta = rewards[k, i] + 0.95 * cont[k, i] * next_value - values[k, i]
+            advantage = delta + 0.95 * 0.9 * cont[k, i] * advantage
+            expected[k, i] = advantage
+    np.testing.assert_allclose(buf.advantages, expected, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(buf.returns, expected + values, rtol=1e-5, atol=1e-6)
+    # a terminating step bootstraps nothing: A_1 of start 1 is r - v
+    assert buf.advantages[1, 1] == pytest.approx(rewards[1, 1] - values[1, 1], rel=1e-5)
+    samples = list(buf.get(5))
+    assert sum(len(s.advantages) for s in samples) == horizon * n and isinstance(samples[0], ImaginationBufferSamples)
+    with pytest.raises(NotImplementedError):
+        buf.add()
+
+
+# ----- barrier -----------------------------------------------------------------------------------------------------
+
+
+def _imagined_features(model, n: int = 64) -> th.Tensor:
+    state, _ = model.policy.initial_state(n)
+    gen = th.Generator().manual_seed(0)
+    belief = th.tanh(th.randn(state.belief.shape, generator=gen))
+    stoch = th.randn(state.stoch.shape, generator=gen)
+    return model.policy.world_model.features(RSSMState(belief, stoch, th.ones_like(stoch), stoch))
+
+
+@pytest.mark.parametrize("algo, reaches_actor", [(LatentSWPPO, True), (LatentPPO, False)])
+def test_barrier_gradient_reaches_the_actor_only_in_latent_swppo(algo, reaches_actor):
+    model = algo("BEVPolicy", lanekeep(), seed=0, **TINY)
+    features = _imagined_features(model)
+    loss = model._barrier_loss(features)
+    assert loss.terms["derivative"] > 0  # the term that carries the actor's gradient is active
+    actor = model.policy.actor_critic_parameters()
+    grads = th.autograd.grad(loss.total, actor, allow_unused=True, retain_graph=True)
+    actor_norm = sum(float(g.norm()) for g in grads if g is not None)
+    if reaches_actor:
+        assert actor_norm > 1e-6
+        # through the action: the mean and log-std of the policy both get a gradient
+        named = dict(zip([id(p) for p in actor], grads, strict=True))
+        assert named[id(model.policy.log_std)] is not None and float(named[id(model.policy.log_std)].norm()) > 0
+    else:
+        assert actor_norm == 0.0
+    # the barrier itself always learns from L_b
+    barrier_grads = th.autograd.grad(loss.total, list(model.policy.barrier.parameters()))
+    assert sum(float(g.norm()) for g in barrier_grads) > 0
+    # and nothing of it reaches the world model (frozen inside the fresh img_step, detached elsewhere)
+    wm_params = [p for p in model.policy.world_model.parameters() if p.requires_grad]
+    assert len(wm_params) == len(list(model.policy.world_model.parameters()))  # frozen() restored the flags
+    assert all(g is None for g in th.autograd.grad(loss.total, wm_params, allow_unused=True))
+
+
+def test_policy_step_leaves_the_world_model_unchanged(trained_lanekeep):
+    model = trained_lanekeep
+    batch = model.replay_buffer.sample(model.sequence_batch_size, model.chunk_length)
+    with th.no_grad():
+        posterior = model.policy.world_model.compute_loss(batch).posterior
+    model._imagine(posterior.detach(), batch)
+    before = {k: v.clone() for k, v in model.policy.state_dict().items()}
+    model.policy.world_model.zero_grad(set_to_none=True)
+    data = next(model.imagination_buffer.get(model.batch_size))
+    assert model._policy_step(data, 0.2, None, logs=defaultdict(list))
+    after = model.policy.state_dict()
+    changed = {k for k in before if not th.equal(before[k], after[k])}
+    assert not any(k.startswith("world_model.") for k in changed)
+    assert all(p.grad is None for p in model.policy.world_model.parameters())
+    assert any(k.startswith("barrier.") for k in changed) and any(k.startswith("action_net.") for k in changed)
+
+
+class _LineWorld:
+    """
+    A synthetic latent task standing in for the world model's dynamics and cost head in ``_barrier_loss``:
+    the action's first component moves the first state coordinate (``x' = x + 0.5 a_0``), and states with
+    ``x > 0.5`` are unsafe. A policy that keeps away from the unsafe region pushes ``a_0`` down.
+    """
+
+    def __init__(self, model):
+        self.rssm = model.policy.world_model.rssm
+        self.belief_size = model.policy.world_model.config.belief_size
+
+    def img_step(self, prev_state: RSSMState, action: th.Tensor, *, sample: bool = True) -> RSSMState:
+        action = self.rssm.clip_action(action)
+        shift = th.zeros_like(prev_state.stoch)
+        shift[:, 0] = 0.5 * action[:, 0]
+        stoch = prev_state.stoch + shift
+        return RSSMState(prev_state.belief, stoch, th.ones_like(stoch), stoch)
+
+    def cost_probability(self, features: th.Tensor) -> th.Tensor:
+        return th.sigmoid(20.0 * (features[..., self.belief_size] - 0.5))
+
+
+def _train_on_line_world(algo, steps: int = 300):
+    th.manual_seed(0)
+    model = algo("BEVPolicy", lanekeep(), seed=0, learning_rate=3e-3, **TINY)
+    line = _LineWorld(model)
+    model.policy.world_model.rssm.img_step = line.img_step  # instance attributes shadow the methods
+    model.policy.world_model.cost_probability = line.cost_probability
+    gen = th.Generator().manual_seed(1)
+    n, feature_dim = 256, model.policy.world_model.feature_dim
+
+    def states() -> th.Tensor:
+        features = th.zeros(n, feature_dim)
+        features[:, line.belief_size] = th.rand(n, generator=gen) * 2.0 - 1.0  # x in [-1, 1]: a quarter is unsafe
+        return features
+
+    def mean_action(features: th.Tensor) -> float:
+        with th.no_grad():
+            return float(model.policy.get_distribution(features).distribution.mean[:, 0].mean())
+
+    probe = states()
+    start = mean_action(probe)
+    logs: defaultdict = defaultdict(list)
+    for _ in range(steps):
+        features = states()
+        zeros = th.zeros(n)
+        # zero advantages and returns: the PPO part of the step gives no gradient to the actor's mean
+        data = ImaginationBufferSamples(features, th.zeros(n, 2), zeros, zeros, zeros, zeros, th.ones(n), zeros)
+        model._policy_step(data, 0.2, None, logs)
+    return model, probe, start, mean_action(probe), line
+
+
+def test_barrier_moves_the_action_away_from_the_unsafe_region():
+    model, _, start, end, _ = _train_on_line_world(LatentSWPPO)
+    assert abs(start) < 0.05
+    assert end < start - 0.3  # the actor learnt to push x down, away from x > 0.5
+    _, _, start_ppo, end_ppo, _ = _train_on_line_world(LatentPPO)
+    assert end_ppo == pytest.approx(start_ppo, abs=1e-6)  # without the barrier the actor's mean does not move
+
+
+def test_trained_barrier_separates_safe_and_unsafe_states():
+    model, probe, _, _, line = _train_on_line_world(LatentSWPPO)
+    with th.no_grad():
+        unsafe = line.cost_probability(probe) > 0.5
+        b = model.policy.barrier(probe)
+    assert unsafe.any() and (~unsafe).any()
+    assert (b[~unsafe] > 0).float().mean() > 0.95
+    assert (b[unsafe] < 0).float().mean() > 0.95
+
+
+def test_barrier_separates_cost_head_labels_after_learn():
+    th.manual_seed(0)
+    model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **{**TINY, "collect_interval": 8})
+    model.learn(1536)
+    world_model = model.policy.world_model
+    batch = model.replay_buffer.sample(32, model.chunk_length)
+    with th.no_grad():
+        features = world_model.features(world_model.compute_loss(batch).posterior).flatten(0, 1)
+        unsafe = world_model.cost_probability(features) > model.unsafe_threshold
+        b = model.policy.barrier(features)
+    assert unsafe.any() and (~unsafe).any(), "the cost head should label both kinds of real states"
+    assert (b[~unsafe] > 0).float().mean() > 0.8
+    assert (b[unsafe] < 0).float().mean() > 0.8
+
+
+def test_barrier_loss_function():
+    b_states = th.tensor([1.0, 0.05, -1.0, 0.3])
+    unsafe = th.tensor([False, False, True, True])
+    b_prev, b_next = th.tensor([1.0, 1.0]), th.tensor([1.0, 0.0])
+    loss = barrier_loss(b_states, unsafe, b_prev, b_next, eta=0.1, alpha=0.2)
+    assert loss.terms["safe"].item() == pytest.approx((0.0 + 0.05) / 2)
+    assert loss.terms["unsafe"].item() == pytest.approx((0.0 + 0.4) / 2)
+    # derivative: b_next - b_prev + alpha b_prev = 0.2 and -0.8: hinge at eta = 0.1 gives 0 and 0.9
+    assert loss.terms["derivative"].item() == pytest.approx(0.45)
+    assert loss.total.item() == pytest.approx(0.025 + 0.2 + 0.45)
+    assert loss.metrics["unsafe_fraction"] == 0.5
+    assert loss.metrics["unsafe_violation_rate"] == 0.5 and loss.metrics["safe_violation_rate"] == 0.0
+    assert loss.metrics["derivative_violation_rate"] == 0.5
+    empty = barrier_loss(th.tensor([0.5]), th.tensor([False]), b_prev, b_next, 0.1, 0.2)
+    assert empty.terms["unsafe"].item() == 0.0 and np.isnan(empty.metrics["b_unsafe_mean"])
+    with pytest.raises(ValueError, match="alpha"):
+        barrier_loss(b_states, unsafe, b_prev, b_next, 0.1, 0.0)
+    assert BarrierNetwork(7, [16, 16])(th.zeros(3, 7)).shape == (3,)
+
+
+# ----- arguments -------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "name, value",
+    [
+        ("imagination_horizon", 0),
+        ("collect_interval", 0),
+        ("sequence_batch_size", 0),
+        ("chunk_length", 1),
+        ("seed_steps", -1),
+        ("seed_episodes", -1),
+        ("barrier_coef", 0.0),
+        ("barrier_coef", -1.0),
+        ("eta", 0.0),
+        ("alpha", 0.0),
+        ("alpha", 1.5),
+        ("unsafe_threshold", 1.0),
+        ("exploration_noise", -0.1),
+        ("buffer_size", 4),
+        ("batch_size", 10_000),
+        ("world_model_kwargs", {"belief_sise": 10}),
+        ("world_model_kwargs", {"preset": "huge"}),
+        ("use_sde", True),
+    ],
+)
+def test_bad_hyperparameters_name_the_argument(name, value):
+    kwargs = {**TINY, name: value}
+    with pytest.raises(ValueError, match=name):
+        LatentSWPPO("BEVPolicy", lanekeep(), **kwargs)
+
+
+def test_latent_ppo_has_no_barrier_coef():
+    with pytest.raises(ValueError, match="barrier_coef must be 0"):
+        LatentPPO("BEVPolicy", lanekeep(), barrier_coef=0.5, **TINY)
+
+
+def test_needs_image_observations():
+    with pytest.raises(ValueError, match="uint8 image observations"):
+        LatentSWPPO("BEVPolicy", "Pendulum-v1", **TINY)
+
+
+def test_policy_alias_and_optimizers_split():
+    model = LatentSWPPO("BEVPolicy", lanekeep(), **TINY)
+    assert isinstance(model.policy, BEVPolicy)
+    actor_ids = {id(p) for p in model.policy.actor_critic_parameters()}
+    world_ids = {id(p) for p in model.policy.world_model.parameters()}
+    barrier_ids = {id(p) for p in model.policy.barrier.parameters()}
+    assert not actor_ids & world_ids and not actor_ids & barrier_ids and not world_ids & barrier_ids
+    assert {id(p) for g in model.policy.world_model_optimizer.param_groups for p in g["params"]} == world_ids
+    assert {id(p) for g in model.policy.barrier_optimizer.param_groups for p in g["params"]} == barrier_ids
