@@ -48,6 +48,7 @@ class Route:
     _cumulative: np.ndarray = field(init=False, repr=False)
     _nearby_cache: dict = field(init=False, repr=False)
     _index_of: dict = field(init=False, repr=False)
+    LANE_END_MARGIN = 5.0  # [m]
 
     def __post_init__(self) -> None:
         if not self.pieces:
@@ -85,7 +86,9 @@ class Route:
         best_lane, best_s, best_lat = piece.lane, s, np.inf
         for lane in self._nearby_lanes(k):
             lane_s, lane_lat = lane.local_coordinates(position)
-            if abs(lane_lat) < best_lat:
+            # A lane counts only along its own extent: a straight lane's coordinates continue past its end, and
+            # would make driving straight on past an exit look like staying on the route.
+            if abs(lane_lat) < best_lat and -self.LANE_END_MARGIN <= lane_s <= lane.length + self.LANE_END_MARGIN:
                 best_lane, best_s, best_lat = lane, lane_s, abs(lane_lat)
         lane_heading = best_lane.heading_at(best_s)
         direction = np.array([np.cos(lane_heading), np.sin(lane_heading)])
