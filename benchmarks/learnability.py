@@ -46,6 +46,8 @@ class Args:
     """PPO seed"""
     out: str = RESULTS
     """output folder"""
+    plot: bool = False
+    """plot every learnability_ppo_* progress.csv in the output folder to a PNG beside it"""
 
 
 def parse_args() -> Args:
@@ -116,6 +118,37 @@ def ppo_curve(args: Args) -> None:
                      f"--seed {args.seed} --ppo-env {args.ppo_env}\nwall time {time.time() - start:.0f} s\n")
 
 
+def plot_curves(args: Args) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import pandas as pd
+
+    for name in sorted(os.listdir(args.out)):
+        progress = os.path.join(args.out, name, "progress.csv")
+        if not (name.startswith("learnability_ppo_") and os.path.exists(progress)):
+            continue
+        data = pd.read_csv(progress)
+        steps = data["time/total_timesteps"]
+        fig, axes = plt.subplots(1, 3, figsize=(13, 3.5))
+        for ax, key, label in zip(
+            axes,
+            ("rollout/ep_rew_mean", "rollout/ep_cost_mean", "rollout/cost_rate"),
+            ("episode return", "EpCost (summed cost per episode)", "CostRate (cost per env step, cumulative)"),
+            strict=True,
+        ):
+            ax.plot(steps, data[key])
+            ax.set_xlabel("env steps")
+            ax.set_title(label)
+            ax.grid(alpha=0.3)
+        fig.suptitle(f"stock PPO CnnPolicy, 4-frame stack: {name.removeprefix('learnability_ppo_')}")
+        fig.tight_layout()
+        fig.savefig(os.path.join(args.out, name, "curve.png"), dpi=80)
+        plt.close(fig)
+        print("wrote", os.path.join(args.out, name, "curve.png"))
+
+
 def main() -> None:
     args = parse_args()
     os.makedirs(args.out, exist_ok=True)
@@ -123,6 +156,8 @@ def main() -> None:
         drivers_report(args)
     if args.ppo_steps > 0:
         ppo_curve(args)
+    if args.plot:
+        plot_curves(args)
 
 
 if __name__ == "__main__":

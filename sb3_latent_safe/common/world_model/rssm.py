@@ -16,7 +16,6 @@ from collections.abc import Callable
 from typing import NamedTuple
 
 import torch as th
-import torch.nn.functional as F
 from torch import nn
 
 from sb3_latent_safe.common.world_model.losses import kl_balance_loss
@@ -66,7 +65,10 @@ class RSSM(nn.Module):
     :param state_size: stochastic state size (paper: 30)
     :param hidden_size: width of the dense layers before and after the GRU (paper: 256)
     :param activation: activation class
-    :param min_std: floor added to the softplus of the predicted std
+    :param min_std: floor of the predicted std, which is ``2 * sigmoid(raw / 2) + min_std`` (DreamerV2's bounded
+        std): with an unbounded std (softplus) nothing pins the latent scale, posterior means and stds grow together
+        (|mean| ~ 50 after a few hundred updates on SafeBEV frames) and the GRU input saturates until the prior
+        ignores the action
     :param action_low: lower action bound (scalar or ``(A,)``), ``-1`` by default
     :param action_high: upper action bound (scalar or ``(A,)``), ``1`` by default
     """
@@ -128,7 +130,7 @@ class RSSM(nn.Module):
 
     def _gaussian(self, net: nn.Module, x: th.Tensor, belief: th.Tensor, sample: bool) -> RSSMState:
         mean, raw_std = net(x).chunk(2, -1)
-        std = F.softplus(raw_std) + self.min_std
+        std = 2.0 * th.sigmoid(raw_std / 2.0) + self.min_std
         stoch = mean + std * th.randn_like(std) if sample else mean  # reparameterised
         return RSSMState(belief, mean, std, stoch)
 
