@@ -4,6 +4,7 @@ Importing the package registers the ``SafeBEV-*`` gymnasium ids.
 """
 
 from sb3_latent_safe import envs  # noqa: F401  (registers the SafeBEV-* ids)
+from sb3_latent_safe.latent_swppo import LatentPPO, LatentSWPPO
 from sb3_latent_safe.version import __version__
 
-__all__ = ["__version__", "envs"]
+__all__ = ["LatentPPO", "LatentSWPPO", "__version__", "envs"]

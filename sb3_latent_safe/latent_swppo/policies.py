@@ -1,0 +1,229 @@
+"""
+``BEVPolicy``: the actor-critic of Latent SW-PPO on the latent state of a world model (paper sections 4.2-4.4).
+
+The policy owns three parts, each with its own optimizer:
+
+- ``world_model`` (:class:`~sb3_latent_safe.common.world_model.LatentWorldModel`, ``world_model_optimizer``):
+  encodes BEV frames and filters them into the latent state ``z_t = (h_t, s_t)``;
+- the actor and critic of SB3's ``ActorCriticPolicy`` (``optimizer``): MLPs on the latent features
+  ``[h_t, s_t]``, a diagonal Gaussian over actions and a value ``v(z_t)``;
+- ``barrier`` (:class:`~sb3_latent_safe.common.barrier.BarrierNetwork`, ``barrier_optimizer``): ``B(z_t)``.
+
+Inputs differ by method, as in sb3-contrib's recurrent policies: :meth:`BEVPolicy.predict` takes frames and a
+recurrent state (it filters them through the world model), while ``forward``, ``evaluate_actions``,
+``get_distribution`` and ``predict_values`` take latent features ``(N, F)``: that is what PPO trains on, in
+imagination. ``observation_space`` is the frame space, as for every SB3 policy.
+"""
+
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.common.type_aliases import Schedule
+from torch import nn
+
+from sb3_latent_safe.common.barrier import BarrierNetwork
+from sb3_latent_safe.common.world_model import LatentWorldModel, RSSMState
+
+__all__ = ["BEVPolicy", "LatentFeatures"]
+
+
+class LatentFeatures(BaseFeaturesExtractor):
+    """
+    The identity on latent features: the world model, not a features extractor, turns frames into features.
+
+    :param observation_space: the frame space (kept for SB3's bookkeeping)
+    :param features_dim: size of the latent features ``F``
+    """
+
+    def __init__(self, observation_space: spaces.Space, features_dim: int):
+        super().__init__(observation_space, features_dim)
+
+    def forward(self, observations: th.Tensor) -> th.Tensor:
+        """:return: the latent features unchanged ``(N, F)``"""
+        return observations
+
+
+class BEVPolicy(ActorCriticPolicy):
+    """
+    Actor-critic on the latent features of a world model that filters BEV frames (see the module docstring).
+
+    :param observation_space: channel-first ``uint8`` frames ``(C, H, W)``
+    :param action_space: ``Box`` of actions ``(A,)``
+    :param lr_schedule: learning-rate schedule of the actor-critic and barrier optimizers
+    :param net_arch: actor and critic hidden layers, e.g. ``dict(pi=[256, 256], vf=[256, 256])``
+    :param activation_fn: activation of the actor and critic
+    :param ortho_init: orthogonal initialisation of the actor and critic
+    :param use_sde: must be False (gSDE is not supported)
+    :param log_std_init: initial log standard deviation of the Gaussian policy
+    :param optimizer_class: optimizer of the actor-critic and of the barrier
+    :param optimizer_kwargs: its keyword arguments, without the learning rate
+    :param world_model_kwargs: ``preset`` (``"default"`` or ``"paper"``) and any field of
+        :class:`~sb3_latent_safe.common.world_model.WorldModelConfig` (its ``learning_rate`` drives
+        ``world_model_optimizer``)
+    :param barrier_kwargs: ``net_arch`` and ``activation_fn`` of the
+        :class:`~sb3_latent_safe.common.barrier.BarrierNetwork`
+    """
+
+    world_model: LatentWorldModel
+    barrier: BarrierNetwork
+
+    def __init__(
+        self,
+        observation_space: spaces.Box,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        activation_fn: type[nn.Module] = nn.ELU,
+        ortho_init: bool = True,
+        use_sde: bool = False,
+        log_std_init: float = -0.5,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        world_model_kwargs: dict[str, Any] | None = None,
+        barrier_kwargs: dict[str, Any] | None = None,
+    ):
+        if use_sde:
+            raise ValueError("BEVPolicy does not support gSDE: use_sde must be False")
+        world_model_kwargs = dict(world_model_kwargs or {})
+        if "device" in world_model_kwargs:
+            raise ValueError("world_model_kwargs must not hold 'device': the algorithm's device argument places the model")
+        # Built first (on the CPU; the algorithm moves the policy) because the actor's input size is its feature size.
+        world_model = LatentWorldModel(observation_space, action_space, device="cpu", **world_model_kwargs)
+        if net_arch is None:
+            net_arch = dict(pi=[128, 128], vf=[128, 128])
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            net_arch=net_arch,
+            activation_fn=activation_fn,
+            ortho_init=ortho_init,
+            use_sde=False,
+            log_std_init=log_std_init,
+            features_extractor_class=LatentFeatures,
+            features_extractor_kwargs=dict(features_dim=world_model.feature_dim),
+            share_features_extractor=True,
+            normalize_images=False,  # the actor and critic see latent features, never pixels
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+        )
+        # self.optimizer, made by _build() above, covers the actor and critic only: the world model and the barrier
+        # are added after it and get their own optimizers.
+        self.world_model_kwargs = world_model_kwargs
+        self.barrier_kwargs = dict(barrier_kwargs or {})
+        self.world_model = world_model
+        self.barrier = BarrierNetwork(world_model.feature_dim, **self.barrier_kwargs)
+        self.world_model_optimizer = world_model.make_optimizer()
+        self.barrier_optimizer = self.optimizer_class(self.barrier.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+        feature_dim = world_model.feature_dim
+        self.latent_space = spaces.Box(-np.inf, np.inf, (feature_dim,), dtype=np.float32)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        for key in ("features_extractor_class", "features_extractor_kwargs", "normalize_images"):
+            data.pop(key, None)
+        for key in ("squash_output", "full_std", "use_expln"):  # gSDE options, which BEVPolicy does not take
+            data.pop(key, None)
+        data.update(world_model_kwargs=self.world_model_kwargs, barrier_kwargs=self.barrier_kwargs)
+        return data
+
+    def actor_critic_parameters(self) -> list[nn.Parameter]:
+        """:return: the parameters of the actor and critic (those of ``optimizer``), without world model and barrier"""
+        return [param for group in self.optimizer.param_groups for param in group["params"]]
+
+    # ----- latent state -------------------------------------------------------------------------------------------
+
+    def initial_state(self, n: int) -> tuple[RSSMState, th.Tensor]:
+        """
+        :param n: number of envs
+        :return: the latent state before an episode and a zero previous action ``(n, A)``
+        """
+        state = self.world_model.rssm.initial(n)
+        return state, th.zeros(n, self.world_model.rssm.action_dim, device=state.belief.device)
+
+    def latent_state(self, features: th.Tensor) -> RSSMState:
+        """
+        The RSSM state behind latent features, enough for :meth:`RSSM.img_step` (it reads the belief and the sample).
+
+        :param features: ``[belief, stoch]`` ``(N, F)``
+        :return: the state; its ``mean`` is the sample and its ``std`` ones (the distribution is not stored in features)
+        """
+        belief, stoch = features.split([self.world_model.config.belief_size, self.world_model.config.state_size], -1)
+        return RSSMState(belief, stoch, th.ones_like(stoch), stoch)
+
+    def observe(
+        self,
+        obs: th.Tensor,
+        state: RSSMState,
+        prev_action: th.Tensor,
+        episode_start: th.Tensor,
+        *,
+        sample: bool = True,
+    ) -> RSSMState:
+        """
+        One filtering step of every env: the posterior ``z_t`` given frame ``o_t``.
+
+        :param obs: ``o_t`` ``(n, C, H, W)``, ``uint8``
+        :param state: ``z_{t-1}``, leading shape ``(n,)``
+        :param prev_action: ``a_{t-1}`` as sent to the env ``(n, A)``
+        :param episode_start: ``(n,)`` bool, ``o_t`` starts an episode (the state and action are reset)
+        :param sample: sample the posterior or take its mean
+        :return: the posterior ``z_t``
+        """
+        embed = self.world_model.encode(obs)
+        post, _ = self.world_model.rssm.obs_step(state, prev_action, embed, episode_start.bool(), sample=sample)
+        return post
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """
+        Act from frames, carrying the latent state between calls like sb3-contrib's recurrent policies.
+
+        :param observation: frames ``(n, C, H, W)`` or one frame ``(C, H, W)`` (channel-last is transposed)
+        :param state: ``(belief, stoch, previous action)`` as returned by the last call; ``None`` starts afresh
+        :param episode_start: ``(n,)``, true where ``observation`` is the first frame of an episode; ``None``: all
+            false (with ``state=None`` the state is the initial one anyway)
+        :param deterministic: the mean action from the posterior mean (reproducible); else sampled
+        :return: the actions (clipped to the action bounds) and the next state
+        """
+        self.set_training_mode(False)
+        if isinstance(observation, tuple) and len(observation) == 2 and isinstance(observation[1], dict):
+            raise ValueError(
+                "predict() got the (obs, info) tuple of a gymnasium reset(): pass only the observation "
+                "(gymnasium env: obs, info = env.reset(); SB3 VecEnv: obs = vec_env.reset())"
+            )
+        obs_tensor, vectorized_env = self.obs_to_tensor(observation)
+        n = obs_tensor.shape[0]
+        if state is None:
+            latent, prev_action = self.initial_state(n)
+        else:
+            if len(state) != 3:
+                raise ValueError(
+                    f"state must be the (belief, stoch, previous action) of the last call, got {len(state)} arrays"
+                )
+            belief, stoch, prev = (th.as_tensor(np.asarray(x), dtype=th.float32, device=self.device) for x in state)
+            if belief.shape[0] != n:
+                raise ValueError(f"state holds {belief.shape[0]} envs but observation holds {n}")
+            latent, prev_action = RSSMState(belief, stoch, th.ones_like(stoch), stoch), prev
+        starts = np.zeros(n, dtype=bool) if episode_start is None else np.asarray(episode_start, dtype=bool).reshape(n)
+        with th.no_grad():
+            post = self.observe(
+                obs_tensor, latent, prev_action, th.as_tensor(starts, device=self.device), sample=not deterministic
+            )
+            actions = self._predict(self.world_model.features(post), deterministic=deterministic)
+        actions = np.clip(
+            actions.cpu().numpy().reshape((-1, *self.action_space.shape)), self.action_space.low, self.action_space.high
+        )
+        next_state = (post.belief.cpu().numpy(), post.stoch.cpu().numpy(), actions.astype(np.float32))
+        if not vectorized_env:
+            actions = actions.squeeze(axis=0)
+        return actions, next_state
