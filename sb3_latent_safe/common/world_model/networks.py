@@ -5,7 +5,7 @@ from collections.abc import Sequence
 import torch as th
 from torch import nn
 
-__all__ = ["ACTIVATIONS", "ConvDecoder", "ConvEncoder", "mlp"]
+__all__ = ["ACTIVATIONS", "ConvDecoder", "ConvEncoder", "dense", "mlp"]
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {"elu": nn.ELU, "relu": nn.ReLU, "silu": nn.SiLU, "tanh": nn.Tanh}
 
@@ -120,7 +120,18 @@ class ConvDecoder(nn.Module):
         return self.net(x.contiguous(memory_format=th.channels_last))
 
 
-def mlp(in_dim: int, out_dim: int, hidden_size: int, layers: int, activation: type[nn.Module]) -> nn.Sequential:
+def dense(in_dim: int, out_dim: int, activation: type[nn.Module], layer_norm: bool = False) -> list[nn.Module]:
+    """
+    :return: ``Linear`` (then ``LayerNorm`` if ``layer_norm``, as in DreamerV2/V3) and the activation
+    """
+    if layer_norm:
+        return [nn.Linear(in_dim, out_dim, bias=False), nn.LayerNorm(out_dim), activation()]
+    return [nn.Linear(in_dim, out_dim), activation()]
+
+
+def mlp(
+    in_dim: int, out_dim: int, hidden_size: int, layers: int, activation: type[nn.Module], layer_norm: bool = False
+) -> nn.Sequential:
     """
     ``layers`` hidden dense layers of ``hidden_size`` units, then a linear output (the paper's heads: 3 x 128).
 
@@ -129,12 +140,13 @@ def mlp(in_dim: int, out_dim: int, hidden_size: int, layers: int, activation: ty
     :param hidden_size: hidden units per layer
     :param layers: number of hidden layers
     :param activation: activation class
+    :param layer_norm: normalise each hidden layer before its activation
     :return: the network
     """
     modules: list[nn.Module] = []
     previous = in_dim
     for _ in range(layers):
-        modules += [nn.Linear(previous, hidden_size), activation()]
+        modules += dense(previous, hidden_size, activation, layer_norm)
         previous = hidden_size
     modules.append(nn.Linear(previous, out_dim))
     return nn.Sequential(*modules)

@@ -19,6 +19,7 @@ import torch as th
 from torch import nn
 
 from sb3_latent_safe.common.world_model.losses import kl_balance_loss
+from sb3_latent_safe.common.world_model.networks import dense, mlp
 
 __all__ = ["RSSM", "RSSMState"]
 
@@ -71,6 +72,7 @@ class RSSM(nn.Module):
         ignores the action
     :param action_low: lower action bound (scalar or ``(A,)``), ``-1`` by default
     :param action_high: upper action bound (scalar or ``(A,)``), ``1`` by default
+    :param layer_norm: normalise the hidden dense layers (DreamerV2/V3; not in the paper)
     """
 
     def __init__(
@@ -84,6 +86,7 @@ class RSSM(nn.Module):
         min_std: float = 0.1,
         action_low: float | th.Tensor = -1.0,
         action_high: float | th.Tensor = 1.0,
+        layer_norm: bool = False,
     ):
         super().__init__()
         self.action_dim = action_dim
@@ -92,14 +95,10 @@ class RSSM(nn.Module):
         self.min_std = min_std
         self.register_buffer("action_low", th.as_tensor(action_low, dtype=th.float32).expand(action_dim).clone())
         self.register_buffer("action_high", th.as_tensor(action_high, dtype=th.float32).expand(action_dim).clone())
-        self.img_in = nn.Sequential(nn.Linear(state_size + action_dim, hidden_size), activation())
+        self.img_in = nn.Sequential(*dense(state_size + action_dim, hidden_size, activation, layer_norm))
         self.gru = nn.GRUCell(hidden_size, belief_size)
-        self.prior_net = nn.Sequential(
-            nn.Linear(belief_size, hidden_size), activation(), nn.Linear(hidden_size, 2 * state_size)
-        )
-        self.post_net = nn.Sequential(
-            nn.Linear(belief_size + embed_dim, hidden_size), activation(), nn.Linear(hidden_size, 2 * state_size)
-        )
+        self.prior_net = mlp(belief_size, 2 * state_size, hidden_size, 1, activation, layer_norm)
+        self.post_net = mlp(belief_size + embed_dim, 2 * state_size, hidden_size, 1, activation, layer_norm)
 
     @property
     def feature_dim(self) -> int:
@@ -224,13 +223,18 @@ class RSSM(nn.Module):
         Roll ``policy`` ``horizon`` steps through the prior from ``start``. Gradients flow as the caller's grad mode
         allows: detach ``start`` (``start.detach()``) to keep them out of the filtering that produced it.
 
-        Timing (``k`` counts imagined steps; row ``k`` of the buffer convention is ``(z_k, a_{k-1}, r_k, c_k)``)::
+        Timing (``k`` counts imagined steps; the heads follow the replay buffer's row convention, in which row ``t``
+        holds what is received on *arriving* at ``o_t``)::
 
-            states   z_0 = start   z_1           z_2          ...  z_H
-            actions      a_0 = pi(z_0)   a_1 = pi(z_1)   ...  a_{H-1}
-                          \\-> img_step -> z_1 ...
-            heads on z_k predict r_k, c_k, cont_k: what is received on *arriving* at z_k (after a_{k-1}),
-            so the reward of taking a_k in z_k is reward(z_{k+1}), and reward(z_0) belongs to the real step.
+            real row t       (o_t, a_{t-1}, r_t, c_t)  --observe-->  posterior z_t = start
+            imagined step k  0                1                2            ...   H
+            state            z_0 = start      z_1              z_2          ...   z_H
+            action           a_0 = pi(z_0)    a_1 = pi(z_1)    a_2          ...   (none)
+            transition       z_{k+1} = img_step(z_k, clip(a_k))
+            heads on z_k     r_k, c_k, cont_k = outcome of a_{k-1} (k >= 1); at k = 0 they re-predict the real row t
+
+        So the reward and cost of taking ``a_k`` in ``z_k`` are ``reward(z_{k+1})`` and ``cost(z_{k+1})``, and a
+        TD error reads ``delta_k = r_{k+1} + gamma * cont_{k+1} * v(z_{k+1}) - v(z_k)``.
 
         :param start: start states, leading shape ``(N,)`` or ``(B, T)`` (flattened to ``N = B * T``)
         :param policy: features ``(N, F)`` -> actions ``(N, A)``

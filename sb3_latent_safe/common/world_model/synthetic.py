@@ -134,12 +134,15 @@ class SyntheticBEVEnv(gym.Env):
         return self._render_frame()
 
 
-def smooth_random_actions(rng: np.random.Generator, previous: np.ndarray, smoothing: float = 0.7) -> np.ndarray:
+def smooth_random_actions(
+    rng: np.random.Generator, previous: np.ndarray, obs: np.ndarray | None = None, smoothing: float = 0.7
+) -> np.ndarray:
     """
     A random driver: actions that drift as an AR(1) process, biased towards accelerating so that crashes happen.
 
     :param rng: random generator
     :param previous: the previous action ``(A,)``
+    :param obs: the current frame (unused)
     :param smoothing: AR coefficient in [0, 1)
     :return: the next action in [-1, 1]
     """
@@ -152,7 +155,8 @@ def record_rows(
     env: gym.Env,
     n_steps: int,
     seed: int,
-    driver: Callable[[np.random.Generator, np.ndarray], np.ndarray] = smooth_random_actions,
+    driver: Callable[[np.random.Generator, np.ndarray, np.ndarray], np.ndarray] = smooth_random_actions,
+    on_reset: Callable[[np.random.Generator], None] | None = None,
 ) -> dict[str, np.ndarray]:
     """
     Drive ``env`` and record ``n_steps`` rows in the replay buffer's convention (one row per frame, resets included:
@@ -161,7 +165,8 @@ def record_rows(
     :param env: a gymnasium env with image observations and ``info["cost"]`` (SafeBEV or :class:`SyntheticBEVEnv`)
     :param n_steps: rows to record
     :param seed: seeds the first reset and the driver
-    :param driver: ``(rng, previous action) -> action``
+    :param driver: ``(rng, previous action, frame as the env returned it) -> action``
+    :param on_reset: called with the driver's ``rng`` after every reset (e.g. to pick a new driver per episode)
     :return: arrays ``observations (N, C, H, W)``, ``actions (N, A)``, ``rewards``, ``costs``, ``is_first``,
         ``is_terminal`` (each ``(N,)``)
     """
@@ -178,16 +183,21 @@ def record_rows(
         rows["is_first"].append(first)
         rows["is_terminal"].append(terminal)
 
-    obs, _ = env.reset(seed=seed)
+    def reset(**kwargs: Any) -> np.ndarray:
+        obs, _ = env.reset(**kwargs)
+        if on_reset is not None:
+            on_reset(rng)
+        append(obs, np.zeros(action_dim, dtype=np.float32), 0.0, 0.0, True, False)
+        return obs
+
+    obs = reset(seed=seed)
     action = np.zeros(action_dim, dtype=np.float32)
-    append(obs, action, 0.0, 0.0, True, False)
     while len(rows["rewards"]) < n_steps:
-        action = driver(rng, action)
+        action = np.asarray(driver(rng, action, obs), dtype=np.float32)
         obs, reward, terminated, truncated, info = env.step(action)
         append(obs, action, float(reward), float(info["cost"]), False, bool(terminated))
         if (terminated or truncated) and len(rows["rewards"]) < n_steps:
-            obs, _ = env.reset()
+            obs = reset()
             action = np.zeros(action_dim, dtype=np.float32)
-            append(obs, action, 0.0, 0.0, True, False)
     dtypes = {"observations": np.uint8, "actions": np.float32, "rewards": np.float32, "costs": np.float32}
     return {k: np.asarray(v, dtype=dtypes.get(k, bool)) for k, v in rows.items()}

@@ -54,6 +54,8 @@ class WorldModelConfig:
     :param head_hidden_size: units per hidden layer of the reward, cost and continuation heads (paper: 128)
     :param head_layers: hidden layers per head (paper: 3)
     :param activation: ``"elu"``, ``"relu"``, ``"silu"`` or ``"tanh"``
+    :param layer_norm: LayerNorm before the activation of every hidden dense layer (RSSM and heads), as in
+        DreamerV2/V3; much faster early learning of the heads through the latent (not in the paper)
     :param min_std: floor of the stochastic state's std
     :param free_nats: per-step floor of each KL term (no gradient below it)
     :param kl_balance: weight of ``KL(sg(post) || prior)`` (trains the prior) against ``KL(post || sg(prior))``
@@ -76,6 +78,7 @@ class WorldModelConfig:
     head_hidden_size: int = 128
     head_layers: int = 3
     activation: str = "elu"
+    layer_norm: bool = True
     min_std: float = 0.1
     free_nats: float = 1.0
     kl_balance: float = 0.8
@@ -139,6 +142,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         head_hidden_size=128,
         head_layers=3,
         activation="relu",
+        layer_norm=False,
     ),
 }
 
@@ -209,6 +213,7 @@ class LatentWorldModel(nn.Module):
             min_std=config.min_std,
             action_low=th.as_tensor(action_space.low, dtype=th.float32),
             action_high=th.as_tensor(action_space.high, dtype=th.float32),
+            layer_norm=config.layer_norm,
         )
         feature_dim = self.rssm.feature_dim
         self.decoder = ConvDecoder(
@@ -216,7 +221,7 @@ class LatentWorldModel(nn.Module):
         )
 
         def head() -> nn.Sequential:
-            return mlp(feature_dim, 1, config.head_hidden_size, config.head_layers, activation)
+            return mlp(feature_dim, 1, config.head_hidden_size, config.head_layers, activation, config.layer_norm)
 
         self.reward_head = head()
         self.cost_head = head()
