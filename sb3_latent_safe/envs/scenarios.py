@@ -201,10 +201,21 @@ class SafeIntersectionEnv(SafeDrivingMixin, _TrafficObeysLimits, IntersectionEnv
         )
         return [controller], crosswalks
 
+    MAX_VEHICLES = 14
+
+    def _create_scene(self) -> None:
+        super()._create_scene()
+        # highway-env's priority rules (RegulatedRoad) deep-copy every vehicle to predict conflicts, 2x per second:
+        # 95% of the step time with 20 cars. The lights separate the crossing flows, so once per 2 s is enough for
+        # the remaining left-turn conflicts.
+        self.road.REGULATION_FREQUENCY = 0.5
+
     def _after_simulate(self) -> None:
-        # IntersectionEnv.step (bypassed by the mixin) keeps traffic flowing: do what it does after simulating.
+        # IntersectionEnv.step (bypassed by the mixin) keeps traffic flowing: do what it does after simulating,
+        # with a cap, as queues at red lights would otherwise grow without bound.
         self._clear_vehicles()
-        self._spawn_vehicle(spawn_probability=self.config["spawn_probability"])
+        if len(self.road.vehicles) < self.MAX_VEHICLES:
+            self._spawn_vehicle(spawn_probability=self.config["spawn_probability"])
 
 
 class SafeCrosswalkEnv(SafeDrivingMixin, AbstractEnv):
