@@ -2,8 +2,8 @@
 
 For each scenario, on the same seeds and the same action sequence, one run measures:
 
-- ``sim``: the simulation alone, highway-env's ``_simulate`` (IDM/MOBIL traffic, kinematics, collisions), no
-  observation, no reward;
+- ``sim``: the simulation alone: highway-env's ``_simulate`` (IDM/MOBIL traffic, kinematics, collisions) plus
+  the traffic that moves the scene (lights, pedestrians, spawning), no observation, no reward, no costs;
 - ``full``: our whole ``step`` (simulation + route + reward + costs + infractions + BEV);
 - ``render``: the BEV render alone (``observation_type.observe()`` after each step);
 - ``grayscale``: highway-env's stock 64x64 ``GrayscaleObservation`` (pygame screenshot) of the same scene.
@@ -79,7 +79,10 @@ def measure(env_id: str, args: Args) -> dict[str, float]:
     for _ in range(args.steps):
         action = np.clip(rng.normal(0.0, 0.2, size=2), -1, 1)
         start = time.perf_counter()
+        sim._advance_traffic_control(1 / sim.config["policy_frequency"])
         sim._simulate(action)
+        sim._after_simulate()  # traffic spawning (intersection), part of the simulation
+        sim._remove_old_crashes()
         t_sim += time.perf_counter() - start
 
         start = time.perf_counter()
