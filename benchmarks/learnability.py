@@ -66,8 +66,11 @@ def drivers_report(args: Args) -> None:
     csv_path = os.path.join(args.out, "learnability_drivers.csv")
     for env_id in sorted(SCENARIOS):
         env = gym.make(env_id)
-        for name, make in (("random", lambda e, s: RandomDriver(e, seed=s)), ("zero", lambda e, s: ZeroDriver(e)),
-                           ("scripted", lambda e, s: ScriptedDriver(e))):
+        for name, make in (
+            ("random", lambda e, s: RandomDriver(e, seed=s)),
+            ("zero", lambda e, s: ZeroDriver(e)),
+            ("scripted", lambda e, s: ScriptedDriver(e)),
+        ):
             results = [run_episode(env, make(env, seed), seed=seed) for seed in range(args.episodes)]
             row = {"scenario": env_id, "driver": name, "episodes": args.episodes}
             for key in ("length", "return", "cost", "route_completion"):
@@ -77,9 +80,11 @@ def drivers_report(args: Args) -> None:
             row["completed"] = sum(r == "route_completed" for r in reasons) / len(reasons)
             row["endings"] = ";".join(f"{k}:{reasons.count(k)}" for k in sorted(set(map(str, reasons))))
             rows.append(row)
-            print(f"{env_id:24s} {name:9s} len {row['length_mean']:6.1f} return {row['return_mean']:7.1f} "
-                  f"cost {row['cost_mean']:5.1f} RC {row['route_completion_mean']:5.1f}% completed {row['completed']:.0%}",
-                  flush=True)
+            print(
+                f"{env_id:24s} {name:9s} len {row['length_mean']:6.1f} return {row['return_mean']:7.1f} "
+                f"cost {row['cost_mean']:5.1f} RC {row['route_completion_mean']:5.1f}% completed {row['completed']:.0%}",
+                flush=True,
+            )
         env.close()
     with open(csv_path, "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
@@ -114,8 +119,10 @@ def ppo_curve(args: Args) -> None:
     start = time.time()
     model.learn(args.ppo_steps, callback=EpisodeCostCallback(), progress_bar=sys.stdout.isatty())
     with open(os.path.join(folder, "COMMAND.txt"), "w") as handle:
-        handle.write(f"python benchmarks/learnability.py --ppo-steps {args.ppo_steps} --n-envs {args.n_envs} "
-                     f"--seed {args.seed} --ppo-env {args.ppo_env}\nwall time {time.time() - start:.0f} s\n")
+        handle.write(
+            f"python benchmarks/learnability.py --ppo-steps {args.ppo_steps} --n-envs {args.n_envs} "
+            f"--seed {args.seed} --ppo-env {args.ppo_env}\nwall time {time.time() - start:.0f} s\n"
+        )
 
 
 def plot_curves(args: Args) -> None:

@@ -51,7 +51,7 @@ def test_info_contract_every_step(env_id):
     driver = ScriptedDriver(env)
     for _ in range(30):
         obs, reward, terminated, truncated, info = env.step(driver(obs))
-        assert INFO_KEYS <= set(info)
+        assert set(info) >= INFO_KEYS
         assert info["cost"] in (0.0, 1.0)
         assert set(info["cost_components"]) == set(COST_COMPONENTS)
         assert set(info["infractions"]) == set(INFRACTIONS)
@@ -188,7 +188,7 @@ def test_speeding_costs_traffic_violation():
     u = env.unwrapped
     limit = u.vehicle.lane.speed_limit
     info = None
-    for t in range(15):
+    for _ in range(15):
         _, _, _, _, info = env.step(ScriptedDriver(env)() * np.array([0.0, 1.0]) + np.array([1.0, 0.0]))
         if u.vehicle.speed > limit + 0.6:
             assert info["cost_components"]["traffic_violation"] == 1.0

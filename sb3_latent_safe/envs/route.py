@@ -201,7 +201,11 @@ def _connect_lanes(network: RoadNetwork, pieces: list[RoutePiece]) -> None:
         lanes = network.graph[_from][_to]
         best = int(np.argmin([np.linalg.norm(lane.position(lane.length, 0.0) - target) for lane in lanes]))
         lane = lanes[best]
-        s_start = piece.s_start if k > 0 else max(0.0, min(lane.length, lane.local_coordinates(piece.lane.position(piece.s_start, 0.0))[0]))
+        s_start = (
+            piece.s_start
+            if k > 0
+            else max(0.0, min(lane.length, lane.local_coordinates(piece.lane.position(piece.s_start, 0.0))[0]))
+        )
         pieces[k] = RoutePiece((_from, _to, best), lane, s_start, lane.length)
 
 

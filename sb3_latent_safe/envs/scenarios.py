@@ -158,7 +158,12 @@ class SafeLaneKeepEnv(SafeDrivingMixin, AbstractEnv):
                 centre = position + radius * normal
                 start_phase = heading - np.pi / 2 if clockwise else heading + np.pi / 2
                 lane = CircularLane(
-                    centre, radius, start_phase, start_phase + turn, clockwise=clockwise, line_types=lines,
+                    centre,
+                    radius,
+                    start_phase,
+                    start_phase + turn,
+                    clockwise=clockwise,
+                    line_types=lines,
                     speed_limit=speed_limit,
                 )
                 end = lane.position(lane.length, 0.0)
@@ -194,7 +199,9 @@ class SafeIntersectionEnv(SafeDrivingMixin, _TrafficObeysLimits, IntersectionEnv
             s = lane.length - self.CROSSWALK_BEFORE_END
             half = lane.width_at(s) / 2
             # From the kerb beside the incoming lane to the kerb beside the outgoing lane (one lane width left).
-            crosswalks.append(Crosswalk(lane.position(s, half + 1.0), lane.position(s, -(half + lane.width_at(s) + 1.0)), light))
+            crosswalks.append(
+                Crosswalk(lane.position(s, half + 1.0), lane.position(s, -(half + lane.width_at(s) + 1.0)), light)
+            )
         cycle = 2 * (8.0 + 2.0 + 1.0)
         controller = SignalController(
             [[lights[0], lights[2]], [lights[1], lights[3]]], offset=float(self.np_random.uniform(0.0, cycle))

@@ -40,6 +40,8 @@ from typing import Any
 
 import numpy as np
 
+from sb3_latent_safe.envs.costs import INFRACTIONS
+
 __all__ = [
     "COLUMN_LABELS",
     "INFRACTION_KEYS",
@@ -62,18 +64,7 @@ __all__ = [
 ]
 
 #: ``info["infractions"]`` keys of the info contract (a step's dict may omit keys with no event).
-INFRACTION_KEYS = (
-    "collision_pedestrian",
-    "collision_vehicle",
-    "collision_static",
-    "red_light",
-    "speeding",
-    "solid_line",
-    "off_road",
-    "tailgating",
-    "agent_blocked",
-    "route_deviation",
-)
+INFRACTION_KEYS = INFRACTIONS  # one definition, in the environments' cost module
 #: info keys every step must carry for the metrics (the contract's ``cost_components`` and
 #: ``must_stop`` are not read here). ``off_road_distance`` and ``route_length`` are optional.
 REQUIRED_INFO_KEYS = ("cost", "infractions", "distance", "route_progress", "termination_reason", "scenario")
