@@ -92,11 +92,13 @@ def recorded(model) -> KeyRecorder:
 
 @pytest.fixture(scope="module")
 def trained_lanekeep():
-    """A LatentSWPPO trained for 512 steps on LaneKeep (32 px frames), shared by the tests that only read it."""
+    """A LatentSWPPO trained for 1536 steps on LaneKeep (32 px frames), shared by the tests that read it."""
     th.manual_seed(0)
-    model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **TINY)
+    # costs are rare (about 6% of the steps): a positive-class weight keeps the cost head from calling every state safe
+    wm_kwargs = {**TINY_WM, "cost_pos_weight": 10.0}
+    model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **{**TINY, "collect_interval": 8, "world_model_kwargs": wm_kwargs})
     model.recorder = recorded(model)
-    model.learn(512)
+    model.learn(1536)
     return model
 
 
@@ -442,16 +444,21 @@ def _train_on_line_world(algo, steps: int = 300):
     return model, probe, start, mean_action(probe), line
 
 
-def test_barrier_moves_the_action_away_from_the_unsafe_region():
-    model, _, start, end, _ = _train_on_line_world(LatentSWPPO)
+@pytest.fixture(scope="module")
+def line_world_swppo():
+    return _train_on_line_world(LatentSWPPO)
+
+
+def test_barrier_moves_the_action_away_from_the_unsafe_region(line_world_swppo):
+    model, _, start, end, _ = line_world_swppo
     assert abs(start) < 0.05
     assert end < start - 0.3  # the actor learnt to push x down, away from x > 0.5
     _, _, start_ppo, end_ppo, _ = _train_on_line_world(LatentPPO)
     assert end_ppo == pytest.approx(start_ppo, abs=1e-6)  # without the barrier the actor's mean does not move
 
 
-def test_trained_barrier_separates_safe_and_unsafe_states():
-    model, probe, _, _, line = _train_on_line_world(LatentSWPPO)
+def test_trained_barrier_separates_safe_and_unsafe_states(line_world_swppo):
+    model, probe, _, _, line = line_world_swppo
     with th.no_grad():
         unsafe = line.cost_probability(probe) > 0.5
         b = model.policy.barrier(probe)
@@ -460,23 +467,24 @@ def test_trained_barrier_separates_safe_and_unsafe_states():
     assert (b[unsafe] < 0).float().mean() > 0.9
 
 
-def test_barrier_separates_cost_head_labels_after_learn():
-    th.manual_seed(0)
-    # costs are rare (about 6% of the steps): a positive-class weight keeps the cost head from calling every state safe
-    wm_kwargs = {**TINY_WM, "cost_pos_weight": 10.0}
-    model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **{**TINY, "collect_interval": 8, "world_model_kwargs": wm_kwargs})
-    model.learn(1536)
+def test_barrier_separates_cost_head_labels_after_learn(trained_lanekeep):
+    model = trained_lanekeep
     world_model = model.policy.world_model
     batch = model.replay_buffer.sample(64, model.chunk_length)
     with th.no_grad():
         posterior = world_model.compute_loss(batch).posterior
     features = {"posterior": world_model.features(posterior).flatten(0, 1)}  # real states, (64 * L, F)
-    model.sequence_batch_size = 64  # imagine from all of them (the buffer is sized by sequence_batch_size)
+    # imagine from all of them: the imagination buffer is sized by sequence_batch_size
+    saved = model.sequence_batch_size, model.imagination_buffer
+    model.sequence_batch_size = 64
     model.imagination_buffer = ImaginationBuffer(
         model.imagination_horizon, model.policy.latent_space, model.action_space, "cpu", n_envs=64 * model.chunk_length
     )
-    model._imagine(posterior, batch)
-    features["imagined"] = th.as_tensor(model.imagination_buffer.observations).flatten(0, 1)
+    try:
+        model._imagine(posterior, batch)
+        features["imagined"] = th.as_tensor(model.imagination_buffer.observations).flatten(0, 1)
+    finally:
+        model.sequence_batch_size, model.imagination_buffer = saved
     for name, states in features.items():
         with th.no_grad():
             unsafe = world_model.cost_probability(states) > model.unsafe_threshold
@@ -557,3 +565,66 @@ def test_policy_alias_and_optimizers_split():
     assert not actor_ids & world_ids and not actor_ids & barrier_ids and not world_ids & barrier_ids
     assert {id(p) for g in model.policy.world_model_optimizer.param_groups for p in g["params"]} == world_ids
     assert {id(p) for g in model.policy.barrier_optimizer.param_groups for p in g["params"]} == barrier_ids
+
+
+# ----- learning ----------------------------------------------------------------------------------------------------
+
+#: settings of the LaneKeep learning test (32 px frames; a world model and an actor small enough for a CPU)
+LEARN = dict(
+    n_steps=100,
+    collect_interval=40,
+    sequence_batch_size=16,
+    chunk_length=16,
+    imagination_horizon=15,
+    batch_size=960,
+    n_epochs=1,
+    learning_rate=1e-4,
+    ent_coef=0.0,
+    seed_steps=1000,
+    seed_episodes=0,
+    buffer_size=20_000,
+    world_model_kwargs=dict(
+        encoder_channels=(16, 32, 64),
+        kernel_size=3,
+        belief_size=64,
+        state_size=16,
+        rssm_hidden_size=64,
+        head_hidden_size=64,
+        head_layers=2,
+        learning_rate=1e-3,
+    ),
+    policy_kwargs=dict(net_arch=[64, 64]),
+    barrier_kwargs=dict(net_arch=[64, 64]),
+    device="cpu",
+)
+LEARN_STEPS = 3000
+EVAL_SEEDS = (0, 1, 2)
+
+
+def agent_return(model, seed: int) -> float:
+    env = gym.make("SafeBEV-LaneKeep-v0", config=SMALL_FRAMES)
+    obs, _ = env.reset(seed=seed)
+    state, start, total, done = None, np.ones(1, dtype=bool), 0.0, False
+    while not done:
+        action, state = model.predict(obs, state=state, episode_start=start, deterministic=True)
+        obs, reward, terminated, truncated, _ = env.step(action)
+        total += float(reward)
+        start, done = np.zeros(1, dtype=bool), terminated or truncated
+    env.close()
+    return total
+
+
+@pytest.mark.slow
+def test_learns_lanekeep_better_than_zero_action_and_half_scripted():
+    from sb3_latent_safe.envs.scripted import ScriptedDriver, ZeroDriver, run_episode
+
+    th.manual_seed(0)
+    model = LatentSWPPO("BEVPolicy", lanekeep(seed=0), seed=0, **LEARN)
+    model.learn(LEARN_STEPS)
+    agent = np.mean([agent_return(model, seed) for seed in EVAL_SEEDS])
+    env = gym.make("SafeBEV-LaneKeep-v0", config=SMALL_FRAMES)
+    zero = np.mean([run_episode(env, ZeroDriver(env), seed)["return"] for seed in EVAL_SEEDS])
+    scripted = np.mean([run_episode(env, ScriptedDriver(env), seed)["return"] for seed in EVAL_SEEDS])
+    env.close()
+    print(f"LaneKeep returns over seeds {EVAL_SEEDS}: agent {agent:.1f}, zero-action {zero:.1f}, scripted {scripted:.1f}")
+    assert agent > zero and agent >= 0.5 * scripted, (agent, zero, scripted)
