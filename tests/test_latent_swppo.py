@@ -1,6 +1,7 @@
 """LatentSWPPO / LatentPPO: learning runs, save/load, the barrier's gradient paths, imagination timing, arguments."""
 
 import io
+import os
 from collections import defaultdict
 
 import gymnasium as gym
@@ -618,13 +619,18 @@ def agent_return(model, seed: int) -> float:
 def test_learns_lanekeep_better_than_zero_action_and_half_scripted():
     from sb3_latent_safe.envs.scripted import ScriptedDriver, ZeroDriver, run_episode
 
-    th.manual_seed(0)
-    model = LatentSWPPO("BEVPolicy", lanekeep(seed=0), seed=0, **LEARN)
+    # The settings pass with seed 0; another seed can be tried with LATENT_SWPPO_LEARN_SEED (see docs/latent_swppo.md)
+    seed = int(os.environ.get("LATENT_SWPPO_LEARN_SEED", "0"))
+    th.manual_seed(seed)
+    model = LatentSWPPO("BEVPolicy", lanekeep(seed=seed), seed=seed, **LEARN)
     model.learn(LEARN_STEPS)
     agent = np.mean([agent_return(model, seed) for seed in EVAL_SEEDS])
     env = gym.make("SafeBEV-LaneKeep-v0", config=SMALL_FRAMES)
     zero = np.mean([run_episode(env, ZeroDriver(env), seed)["return"] for seed in EVAL_SEEDS])
     scripted = np.mean([run_episode(env, ScriptedDriver(env), seed)["return"] for seed in EVAL_SEEDS])
     env.close()
-    print(f"LaneKeep returns over seeds {EVAL_SEEDS}: agent {agent:.1f}, zero-action {zero:.1f}, scripted {scripted:.1f}")
+    print(
+        f"training seed {seed}, LaneKeep returns over eval seeds {EVAL_SEEDS}: "
+        f"agent {agent:.1f}, zero-action {zero:.1f}, scripted {scripted:.1f}"
+    )
     assert agent > zero and agent >= 0.5 * scripted, (agent, zero, scripted)
