@@ -299,6 +299,36 @@ def test_imagination_rows_follow_the_timing_diagram(trained_lanekeep):
         th.testing.assert_close(th.as_tensor(buf.log_probs), log_prob.reshape(horizon, n_starts), rtol=1e-4, atol=1e-4)
 
 
+def test_return_gap_compares_the_same_steps():
+    from sb3_latent_safe.common.type_aliases import SequenceBatch
+
+    model = LatentSWPPO("BEVPolicy", lanekeep(), **{**TINY, "gamma": 0.5})
+    length, horizon = 5, 2
+    rewards = th.tensor([[0.0, 1.0, 2.0, 3.0, 4.0]])
+    is_first = th.tensor([[True, False, False, True, False]])  # a new episode starts at row 3
+    batch = SequenceBatch(
+        th.zeros(1, length, 3, 32, 32, dtype=th.uint8),
+        th.zeros(1, length, 2),
+        rewards,
+        th.zeros(1, length),
+        is_first,
+        th.zeros(1, length, dtype=th.bool),
+    )
+    # a perfect model: imagined step k from row t is the real reward of row t + k + 1 (and 0 past the chunk)
+    imagined = th.zeros(length, horizon)
+    for t in range(length):
+        for k in range(horizon):
+            if t + k + 1 < length:
+                imagined[t, k] = rewards[0, t + k + 1]
+    gap = model._return_gap(imagined, th.ones(length, horizon), batch)
+    assert gap["return_gap"] == pytest.approx(0.0)
+    # real returns, cut where row 3 starts another episode: t=0: 1 + 0.5 * 2, t=1: 2, t=3: 4; t=2 and t=4 have no step
+    assert gap["real_return"] == pytest.approx((2.0 + 2.0 + 4.0) / 3)
+    optimistic = model._return_gap(imagined + 1.0, th.ones(length, horizon), batch)
+    # +1 on each counted step: t=0 counts 2 steps (1 + 0.5), t=1 and t=3 one step each
+    assert optimistic["return_gap"] == pytest.approx((1.5 + 1.0 + 1.0) / 3)
+
+
 def test_imagination_buffer_gae_with_continuation():
     from gymnasium import spaces
 
