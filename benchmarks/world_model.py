@@ -52,7 +52,7 @@ class Args:
     """held-out real steps (other seeds)"""
     random_driver_fraction: float = 0.25
     """fraction of episodes driven by uniform random actions (the others: the scripted driver plus noise)"""
-    updates: int = 600
+    updates: int = 800
     """world-model updates before the held-out evaluation"""
     eval_preset: str = "default"
     """preset trained for the quality figures"""
@@ -74,8 +74,10 @@ class Args:
     """steps filtered with the posterior before an open-loop rollout"""
     open_loop_horizon: int = 15
     """H: open-loop steps predicted with the prior along the real actions"""
-    threads: int = 2
-    """torch CPU threads"""
+    threads: int = 1
+    """torch CPU threads for training and evaluation (1 is faster when other jobs share the CPU)"""
+    timing_threads: tuple[int, ...] = (1, 2)
+    """torch CPU thread counts timed for each preset"""
     device: str = "auto"
     """torch device"""
     seed: int = 0
@@ -226,8 +228,7 @@ def to_buffer(rows: dict[str, np.ndarray], device: th.device) -> SequenceReplayB
 
 
 def time_preset(preset: str, obs_shape: tuple[int, ...], args: Args, queue: Any) -> None:
-    """Runs in its own process: seconds per update, imagined steps per second, peak memory."""
-    th.set_num_threads(args.threads)
+    """Runs in its own process: seconds per update (wall and CPU) per thread count, imagined steps/s, peak memory."""
     th.manual_seed(args.seed)
     device = get_device(args.device)
     obs_space = spaces.Box(0, 255, obs_shape, np.uint8)
@@ -235,37 +236,40 @@ def time_preset(preset: str, obs_shape: tuple[int, ...], args: Args, queue: Any)
     optimizer = model.make_optimizer()
     result: dict[str, Any] = {"parameters": sum(p.numel() for p in model.parameters())}
     batch_size = args.batch_size
-    for length in args.timing_chunk_lengths:
-        gen = th.Generator().manual_seed(length)
-        frames = (th.rand(batch_size, length, *obs_shape, generator=gen) < 0.05).to(th.uint8) * 255
-        batch = SequenceBatch(
-            frames,
-            th.rand(batch_size, length, 2, generator=gen) * 2 - 1,
-            th.randn(batch_size, length, generator=gen),
-            (th.rand(batch_size, length, generator=gen) < 0.1).float(),
-            th.zeros(batch_size, length, dtype=th.bool),
-            th.zeros(batch_size, length, dtype=th.bool),
-        )
-        batch = SequenceBatch(*(x.to(device) for x in batch))
-        times = []
-        for i in range(args.timing_updates + 2):
-            start = time.perf_counter()
-            _, posterior = model.update(batch, optimizer)
-            if device.type == "cuda":
-                th.cuda.synchronize()
-            if i >= 2:
-                times.append(time.perf_counter() - start)
-        result[f"update_L{length}"] = (float(np.median(times)), float(np.min(times)), float(np.max(times)))
-    # imagination from every posterior state of the last batch, the policy a small MLP
+    for threads in args.timing_threads:
+        th.set_num_threads(threads)
+        for length in args.timing_chunk_lengths:
+            gen = th.Generator().manual_seed(length)
+            frames = (th.rand(batch_size, length, *obs_shape, generator=gen) < 0.05).to(th.uint8) * 255
+            batch = SequenceBatch(
+                frames,
+                th.rand(batch_size, length, 2, generator=gen) * 2 - 1,
+                th.randn(batch_size, length, generator=gen),
+                (th.rand(batch_size, length, generator=gen) < 0.1).float(),
+                th.zeros(batch_size, length, dtype=th.bool),
+                th.zeros(batch_size, length, dtype=th.bool),
+            )
+            batch = SequenceBatch(*(x.to(device) for x in batch))
+            wall, cpu = [], []
+            for i in range(args.timing_updates + 2):
+                start, start_cpu = time.perf_counter(), time.process_time()
+                _, posterior = model.update(batch, optimizer)
+                if device.type == "cuda":
+                    th.cuda.synchronize()
+                if i >= 2:
+                    wall.append(time.perf_counter() - start)
+                    cpu.append(time.process_time() - start_cpu)
+            result[f"update_T{threads}_L{length}"] = (float(np.median(wall)), float(np.min(wall)), float(np.median(cpu)))
+    # imagination from every posterior state of the last batch, the policy a small MLP, with the first thread count
+    th.set_num_threads(args.timing_threads[0])
     actor = th.nn.Sequential(th.nn.Linear(model.feature_dim, 64), th.nn.ELU(), th.nn.Linear(64, 2), th.nn.Tanh()).to(device)
-    start_states = posterior
-    n_starts = start_states.belief.shape[0] * start_states.belief.shape[1]
+    n_starts = posterior.belief.shape[0] * posterior.belief.shape[1]
     with th.no_grad():
-        model.rssm.imagine(start_states, actor, args.imagine_horizon)
+        model.rssm.imagine(posterior, actor, args.imagine_horizon)
         times = []
         for _ in range(3):
             start = time.perf_counter()
-            states, _ = model.rssm.imagine(start_states, actor, args.imagine_horizon)
+            states, _ = model.rssm.imagine(posterior, actor, args.imagine_horizon)
             feat = model.features(states)
             model.reward(feat), model.cost_probability(feat), model.continuation_probability(feat)
             if device.type == "cuda":
@@ -407,19 +411,29 @@ def main() -> None:
     log(f"  frames {obs_shape} uint8")
     log()
 
-    log(f"== speed (B={args.batch_size}; median of {args.timing_updates} updates after 2 warm-ups, [min, max]) ==")
+    log(
+        f"== speed (B={args.batch_size}; median of {args.timing_updates} updates after 2 warm-ups: wall s/update "
+        "[fastest], CPU s/update, frames/s; each preset in its own process) =="
+    )
     timing = time_presets(obs_shape, args)
     for preset, result in timing.items():
         log(
             f"{preset}: {result['parameters']:,} parameters, peak RSS {result['peak_rss_mib']:.0f} MiB"
             + (f", peak CUDA {result['peak_cuda_mib']:.0f} MiB" if "peak_cuda_mib" in result else "")
         )
-        for length in args.timing_chunk_lengths:
-            median, low, high = result[f"update_L{length}"]
-            fps = args.batch_size * length / median
-            log(f"  L={length:3d}: {median:.3f} s/update [{low:.3f}, {high:.3f}], {fps:,.0f} frames/s")
+        for threads in args.timing_threads:
+            for length in args.timing_chunk_lengths:
+                median, low, cpu = result[f"update_T{threads}_L{length}"]
+                fps = args.batch_size * length / median
+                log(
+                    f"  threads {threads}, L={length:3d}: {median:.3f} s/update [{low:.3f}], CPU {cpu:.3f} s, "
+                    f"{fps:,.0f} frames/s"
+                )
         n_starts, rate = result["imagine"]
-        log(f"  imagination: {rate:,.0f} imagined steps/s ({n_starts} starts x H={args.imagine_horizon}, with the heads)")
+        log(
+            f"  imagination ({args.timing_threads[0]} thread): {rate:,.0f} imagined steps/s "
+            f"({n_starts} starts x H={args.imagine_horizon}, heads included, no grad)"
+        )
     log()
 
     th.manual_seed(args.seed)
@@ -474,8 +488,13 @@ def main() -> None:
     default = timing.get("default")
     log("== targets ==")
     if default is not None and 32 in args.timing_chunk_lengths:
-        seconds = default["update_L32"][0]
-        log(f"default preset <= 0.5 s/update at B=16, L=32: {seconds:.3f} s -> {'met' if seconds <= 0.5 else 'NOT met'}")
+        for threads in args.timing_threads:
+            seconds = default[f"update_T{threads}_L32"][0]
+            verdict = "met" if seconds <= 0.5 else "NOT met"
+            log(
+                f"default preset <= 0.5 s/update at B={args.batch_size}, L=32, {threads} thread(s): "
+                f"{seconds:.3f} s -> {verdict}"
+            )
     auc = quality[""]["cost_auc"]
     log(f"cost-head ROC-AUC >= 0.9 held out: {auc:.3f} -> {'met' if auc >= 0.9 else 'NOT met'}")
     log(f"load average at end: {os.getloadavg()[0]:.2f}; total {time.perf_counter() - started:.0f} s")

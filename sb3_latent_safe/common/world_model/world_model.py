@@ -37,7 +37,9 @@ LOSS_TERMS = ("kl", "recon", "reward", "cost", "cont")
 
 
 def _default_scales() -> dict[str, float]:
-    return {name: 1.0 for name in LOSS_TERMS}
+    # The reconstruction is a per-frame sum over 3 x 64 x 64 pixels (thousands of nats) and would otherwise drown
+    # the heads' pull on the shared latent; x10 gave a faster-learning cost head in benchmarks/world_model.py.
+    return {"kl": 1.0, "recon": 1.0, "reward": 10.0, "cost": 10.0, "cont": 1.0}
 
 
 @dataclass(frozen=True)
@@ -63,14 +65,14 @@ class WorldModelConfig:
     :param foreground_share: in ``"balanced_bce"``, the share of a channel's weight on its foreground pixels
     :param cost_pos_weight: weight of the ``cost = 1`` term of the cost head's BCE (costs are rare)
     :param loss_scales: weight of each term in the total: keys ``kl``, ``recon``, ``reward``, ``cost``, ``cont``
-        (missing keys keep 1.0)
+        (missing keys keep their defaults: ``reward`` and ``cost`` 10, the others 1)
     :param learning_rate: Adam learning rate of :meth:`LatentWorldModel.make_optimizer`
     :param adam_eps: Adam epsilon
     :param max_grad_norm: gradient-norm clip of :meth:`LatentWorldModel.update`
     """
 
-    encoder_channels: tuple[int, ...] = (16, 32, 64, 128)
-    kernel_size: int = 4
+    encoder_channels: tuple[int, ...] = (8, 16, 32, 64)
+    kernel_size: int = 3
     embed_dim: int | None = None
     belief_size: int = 200
     state_size: int = 30
@@ -80,13 +82,13 @@ class WorldModelConfig:
     activation: str = "elu"
     layer_norm: bool = True
     min_std: float = 0.1
-    free_nats: float = 1.0
+    free_nats: float = 3.0
     kl_balance: float = 0.8
     recon_loss: str = "balanced_bce"
     foreground_share: float = 0.5
     cost_pos_weight: float = 1.0
     loss_scales: dict[str, float] = field(default_factory=_default_scales)
-    learning_rate: float = 6e-4
+    learning_rate: float = 1e-3
     adam_eps: float = 1e-5
     max_grad_norm: float = 100.0
 
@@ -128,8 +130,9 @@ class WorldModelConfig:
         return cls(**{**PRESETS[preset], **overrides})
 
 
-#: ``paper``: the sizes of section 5.2. ``default``: smaller convs without the 1024 linear, sized for a 2-core CPU
-#: (see ``benchmarks/results/world_model.txt`` for the seconds per update of both).
+#: ``paper``: the sizes of section 5.2 (ReLU, no LayerNorm). ``default`` (the field defaults above): 4x narrower convs
+#: (8-16-32-64) without the 1024 linear, and LayerNorm, sized for a 2-core CPU; belief, state and heads as the paper.
+#: Loss settings (free nats, scales, learning rate) are shared. ``benchmarks/results/world_model.txt`` times both.
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     "paper": dict(
