@@ -124,12 +124,12 @@ def test_driving_score_is_rc_times_is():
 def test_aggregate_means_and_per_km():
     # route A: RC 100, IS 1 -> DS 100; 1000 m
     a = EpisodeRecord.from_infos(make_episode(10, distance=100.0, final_progress=1.0))
-    # route B: RC 50, IS 0.42 -> DS 21; 500 m, one agent-blocked and one off-road event
+    # route B: RC 50 * (1 - 100 / 500) = 40, IS 0.42 -> DS 16.8; 500 m, 100 of them off road
     b_events = [(1, "collision_vehicle"), (2, "red_light"), (3, "agent_blocked"), (4, "off_road")]
-    b = EpisodeRecord.from_infos(make_episode(5, distance=100.0, final_progress=0.5, events=b_events))
+    b = EpisodeRecord.from_infos(make_episode(5, distance=100.0, final_progress=0.5, events=b_events, off_road_steps=(4,)))
     metrics = aggregate([a, b])
-    assert metrics["DS"] == pytest.approx((100.0 + 21.0) / 2)
-    assert metrics["RC"] == pytest.approx(75.0)
+    assert metrics["DS"] == pytest.approx((100.0 + 16.8) / 2)
+    assert metrics["RC"] == pytest.approx(70.0)
     assert metrics["IS"] == pytest.approx((1.0 + 0.42) / 2)
     assert metrics["km"] == pytest.approx(1.5)
     assert metrics["episodes"] == 2
@@ -137,10 +137,70 @@ def test_aggregate_means_and_per_km():
     assert metrics["CV"] == pytest.approx(1 / 1.5)
     assert metrics["RI"] == pytest.approx(1 / 1.5)
     assert metrics["AB"] == pytest.approx(1 / 1.5)
-    assert metrics["OR"] == pytest.approx(1 / 1.5)
+    # off-road is a distance share, not an event count: 100 m of 1500 m -> 6.67 %
+    assert metrics["OR"] == pytest.approx(100.0 * 100.0 / 1500.0)
     assert metrics["CP"] == 0.0
     assert metrics["CO"] == 0.0
     assert infractions_per_km([a, b]) == {key: metrics[key] for key in ("CP", "CV", "CO", "RI", "AB", "OR")}
+
+
+def test_episode_with_several_infractions_of_different_kinds():
+    """One route, every metric by hand.
+
+    10 steps of 50 m = 500 m driven on a 1000 m route, 45 % of it covered; steps 6 and 7 off the road (100 m).
+    Infractions: 1 pedestrian and 1 vehicle collision on the same step, a second vehicle collision, 1 static
+    collision, 2 red lights on one step, 1 agent blocked, 1 speeding and 1 tailgating (neither enters IS).
+    Cost 1 on 6 of the 10 steps.
+    """
+    per_step = {
+        0: {"speeding": 1},
+        1: {"collision_pedestrian": 1, "collision_vehicle": 1},
+        2: {"tailgating": 1},
+        3: {"collision_vehicle": 1},
+        4: {"collision_static": 1},
+        5: {"red_light": 2},
+        8: {"agent_blocked": 1},
+    }
+    infos = []
+    for step in range(10):
+        info = make_info(
+            cost=1.0 if step in (0, 1, 3, 4, 5, 6) else 0.0,
+            infractions=per_step.get(step, {}),
+            distance=50.0,
+            route_progress=0.045 * (step + 1),
+            termination_reason="collision" if step == 9 else None,
+            route_length=1000.0,
+        )
+        if step in (6, 7):
+            info["off_road_distance"] = 50.0
+        infos.append(info)
+    record = EpisodeRecord.from_infos(infos)
+    assert record.infractions == {
+        **dict.fromkeys(INFRACTION_KEYS, 0),
+        "speeding": 1,
+        "collision_pedestrian": 1,
+        "collision_vehicle": 2,
+        "tailgating": 1,
+        "collision_static": 1,
+        "red_light": 2,
+        "agent_blocked": 1,
+    }
+    assert record.termination_reason == "collision"
+    # RC = 100 * (0.45 - 100 / 1000) = 35
+    assert route_completion(record) == pytest.approx(35.0)
+    # IS = 0.50^1 * 0.60^2 * 0.65^1 * 0.70^2 = 0.5 * 0.36 * 0.65 * 0.49 = 0.057330
+    assert infraction_score(record) == pytest.approx(0.05733)
+    # DS = 35 * 0.05733 = 2.00655
+    assert driving_score(record) == pytest.approx(2.00655)
+    metrics = aggregate([record])
+    assert metrics["DS"] == pytest.approx(2.00655)
+    # per km over 0.5 km: CP 1 -> 2, CV 2 -> 4, CO 1 -> 2, RI 2 -> 4, AB 1 -> 2; OR = 100 m / 500 m = 20 %
+    assert {key: metrics[key] for key in ("CP", "CV", "CO", "RI", "AB", "OR")} == pytest.approx(
+        {"CP": 2.0, "CV": 4.0, "CO": 2.0, "RI": 4.0, "AB": 2.0, "OR": 20.0}
+    )
+    assert metrics["EpCost"] == 6.0
+    assert metrics["EpCostPerStep"] == pytest.approx(0.6)
+    assert metrics["km"] == pytest.approx(0.5)
 
 
 def test_per_km_is_nan_without_distance():

@@ -14,7 +14,8 @@ Per route:
 
 Over a set of routes (:func:`aggregate`): the means of DS, RC and IS over routes, and infractions
 per km (:func:`infractions_per_km`): the total count of each infraction over all routes divided by
-the total km driven over all routes.
+the total km driven over all routes; for off-road (``OR``) the paper counts distance, not events:
+km driven off the road / km driven, in percent.
 
 Three cost metrics, named so they cannot be confused:
 
@@ -75,14 +76,13 @@ INFRACTION_PENALTIES = {
     "collision_static": 0.65,
     "red_light": 0.70,
 }
-#: Table 1 abbreviation -> infraction key, for the per-km rates
+#: Table 1 abbreviation -> infraction key, for the per-km rates (off-road, ``OR``, is a distance share instead)
 PER_KM_INFRACTIONS = {
     "CP": "collision_pedestrian",
     "CV": "collision_vehicle",
     "CO": "collision_static",
     "RI": "red_light",
     "AB": "agent_blocked",
-    "OR": "off_road",
 }
 TABLE1_COLUMNS = ("DS", "RC", "IS", "CP", "CV", "CO", "RI", "AB", "OR")
 #: header text of each metric key of :func:`aggregate` in :func:`format_table`
@@ -91,6 +91,7 @@ COLUMN_LABELS = {
     "RC": "RC (%)",
     "IS": "IS",
     **{abbrev: f"{abbrev} (/km)" for abbrev in PER_KM_INFRACTIONS},
+    "OR": "OR (%)",
     "EpCost": "EpCost",
     "EpCostPerStep": "EpCostPerStep",
     "km": "km driven",
@@ -282,21 +283,25 @@ def _check_records(records: Sequence[EpisodeRecord]) -> None:
 
 def infractions_per_km(records: Sequence[EpisodeRecord]) -> dict[str, float]:
     """
-    Infractions per km for ``CP, CV, CO, RI, AB, OR`` (:data:`PER_KM_INFRACTIONS`): the total count over
-    all routes divided by the total km driven over all routes.
+    The infractions-per-km columns of Table 1: ``CP, CV, CO, RI, AB`` (:data:`PER_KM_INFRACTIONS`) as the
+    total count over all routes divided by the total km driven over all routes, and ``OR`` as the paper
+    defines off-road: total km driven off the road / total km driven, times 100 (percent).
 
     When no distance was driven at all the rates are undefined and every rate is ``nan`` (shown as
     ``nan`` in tables) rather than a number made up from a floor on the distance.
 
     :param records: the episodes
-    :return: abbreviation -> count per km
+    :return: abbreviation -> count per km (``OR``: percent of the distance)
     """
     _check_records(records)
-    km = sum(record.distance for record in records) / 1000.0
+    metres = sum(record.distance for record in records)
+    km = metres / 1000.0
     rates = {}
     for abbrev, key in PER_KM_INFRACTIONS.items():
         count = sum(record.infractions[key] for record in records)
         rates[abbrev] = count / km if km > 0.0 else float("nan")
+    off_road = sum(record.off_road_distance for record in records)
+    rates["OR"] = 100.0 * off_road / metres if metres > 0.0 else float("nan")
     return rates
 
 
@@ -346,7 +351,7 @@ def aggregate(records: Sequence[EpisodeRecord]) -> dict[str, float]:
     The metrics of a set of routes (one evaluation run of one seed).
 
     Keys: ``DS``, ``RC``, ``IS`` (means over routes; DS is the mean of the per-route products, not the
-    product of the means), ``CP``, ``CV``, ``CO``, ``RI``, ``AB``, ``OR`` (per km, see
+    product of the means), ``CP``, ``CV``, ``CO``, ``RI``, ``AB`` (per km), ``OR`` (percent of the distance off road, see
     :func:`infractions_per_km`), ``EpCost``, ``EpCostPerStep``, ``km`` (total km driven) and ``episodes``.
 
     :param records: the episodes
