@@ -1,0 +1,58 @@
+# LatentPPO (LatentSWPPO with the barrier off, the paper's ablation) in the RL Zoo:
+#   python -m rl_zoo3.train --algo latent_ppo --env SafeBEV-Highway-v0 -P
+#
+# Keyed by env id; `default:` serves every other id. Found without --conf-file (sb3_latent_safe.zoo).
+# Tuning status: NOT tuned. The networks and batch sizes are the CPU-sized configuration of
+# benchmarks/learning_curves.py (latent_kwargs); the update schedule (n_steps, collect_interval) and n_timesteps
+# are a short CPU budget chosen so the main job ends in a few minutes on 2 cores: a smoke run, not a result.
+# For real runs raise n_timesteps (-n 200000) and lower n_steps to 100 with collect_interval 20, as in the benchmark.
+# barrier_coef is 0 (the ablation); the barrier is still trained as a probe with the same eta and alpha. --optimize
+# never samples them (sb3_latent_safe/zoo/samplers.py).
+#
+# Episode cost in the logs: rl_zoo3 wraps envs in SB3's Monitor (no cost); CostMonitor outside it adds `c` to the
+# episode info, ZooEpisodeCostCallback logs rollout/ep_cost_mean and rollout/cost_rate and sums the run up.
+
+default: &latent_cpu
+  policy: BEVPolicy
+  n_timesteps: 3000
+  n_envs: 1
+  env_wrapper: sb3_latent_safe.common.monitor.CostMonitor
+  callback: sb3_latent_safe.zoo.callbacks.ZooEpisodeCostCallback
+  n_steps: 500
+  collect_interval: 5
+  seed_steps: 1000
+  seed_episodes: 0
+  sequence_batch_size: 16
+  chunk_length: 16
+  imagination_horizon: 15
+  batch_size: 960
+  n_epochs: 1
+  learning_rate: 0.0001
+  ent_coef: 0.0
+  buffer_size: 50000
+  barrier_coef: 0.0
+  eta: 0.1
+  alpha: 0.2
+  world_model_kwargs:
+    encoder_channels: [16, 32, 64, 128]
+    kernel_size: 3
+    belief_size: 64
+    state_size: 16
+    rssm_hidden_size: 64
+    head_hidden_size: 64
+    head_layers: 2
+    learning_rate: 0.001
+    cost_pos_weight: 10.0
+  policy_kwargs: "dict(net_arch=[64, 64])"
+  barrier_kwargs:
+    net_arch: [64, 64]
+
+SafeBEV-Highway-v0: *latent_cpu
+SafeBEV-Roundabout-v0: *latent_cpu
+SafeBEV-Intersection-v0: *latent_cpu
+SafeBEV-TrainMix-v0: *latent_cpu
+
+# No traffic: a shorter seed phase is enough.
+SafeBEV-LaneKeep-v0:
+  <<: *latent_cpu
+  seed_steps: 500
