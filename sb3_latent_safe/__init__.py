@@ -5,6 +5,9 @@ Importing the package registers the ``SafeBEV-*`` gymnasium ids.
 
 from sb3_latent_safe import envs  # noqa: F401  (registers the SafeBEV-* ids)
 from sb3_latent_safe.latent_swppo import LatentPPO, LatentSWPPO
+from sb3_latent_safe.ppo_lagrangian import PPOLagrangian
+from sb3_latent_safe.roach_ppo import RoachPPO
+from sb3_latent_safe.swppo import SWPPO
 from sb3_latent_safe.version import __version__
 
-__all__ = ["LatentPPO", "LatentSWPPO", "__version__", "envs"]
+__all__ = ["SWPPO", "LatentPPO", "LatentSWPPO", "PPOLagrangian", "RoachPPO", "__version__", "envs"]

@@ -13,11 +13,17 @@ from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from sb3_latent_safe.latent_swppo import LatentPPO, LatentSWPPO
+from sb3_latent_safe.ppo_lagrangian import PPOLagrangian
+from sb3_latent_safe.roach_ppo import RoachPPO
+from sb3_latent_safe.swppo import SWPPO
 
 #: ours first, then the stock SB3 baselines (trained unchanged, with ``CnnPolicy`` and frame stacking)
 ALGORITHMS: dict[str, type[BaseAlgorithm]] = {
     "latent_swppo": LatentSWPPO,
     "latent_ppo": LatentPPO,
+    "swppo": SWPPO,
+    "ppo_lagrangian": PPOLagrangian,
+    "roach_ppo": RoachPPO,
     "ppo": PPO,
     "sac": SAC,
 }
