@@ -361,6 +361,69 @@ def test_exploration_loss_pulls_acceleration_towards_braking():
     assert abs(modes[0.0]) < 0.2 and modes[1.0] < -0.6, modes
 
 
+# ----- SWPPO ------------------------------------------------------------------------------------------------------
+
+
+class ActionShowsEnv(ToyCostEnv):
+    """The next observation shows the action (``o_{t+1}[0] = a_0``); cost 1 when ``a_0 > 0``; reward ``a_0``."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        a0 = float(np.clip(action[0], -1, 1))
+        obs[0] = a0
+        info["cost"] = float(a0 > 0)
+        return obs, reward, terminated, truncated, info
+
+
+def test_swppo_barrier_separates_labels_and_penalises_unsafe_transitions():
+    model = SWPPO("MlpPolicy", DummyVecEnv([lambda: CostMonitor(ActionShowsEnv())]), seed=0, barrier_epochs=20, **TOY)
+    recorder = recorded(model)
+    model.learn(200)
+    # MlpPolicy's features are the observation: B should be negative where o[0] > 0 (the unsafe states)
+    grid = th.zeros(200, 3)
+    grid[:, 0] = th.linspace(-1, 1, 200)
+    with th.no_grad():
+        b = model.policy.barrier(model.policy.barrier_features(grid))
+    assert (b[grid[:, 0] < -0.2] > 0).float().mean() > 0.9 and (b[grid[:, 0] > 0.2] < 0).float().mean() > 0.9
+    last = recorder.dumps[-1]
+    assert last["safety/penalty_unsafe_mean"] > 2 * last["safety/penalty_safe_mean"]
+    assert last["safety/unsafe_violation_rate"] < 0.2 and last["safety/safe_violation_rate"] < 0.2
+
+
+def test_swppo_penalty_enters_the_rewards_and_advantages():
+    model = SWPPO("MlpPolicy", DummyVecEnv([lambda: CostMonitor(ActionShowsEnv())]), seed=0, barrier_coef=3.0, **TOY)
+    model.learn(40)  # one rollout, one update
+    buffer = model.rollout_buffer
+    z, z_next, _, known = model._transitions()
+    assert known.all()  # truncations keep their terminal observation
+    with th.no_grad():
+        b, b_next = model.policy.barrier(z), model.policy.barrier(z_next)
+    # get() flattened the arrays after the penalty: (T, E) -> (T * E,) with one env keeps the order
+    actions = buffer.actions.reshape(40, -1)[:, 0]
+    expected = np.clip(actions, -1, 1) - 3.0 * th.relu(model.eta - (b_next - (1 - model.alpha) * b)).numpy().reshape(-1)
+    # rows 9, 19, ... end a truncated episode: SB3 added gamma * V(terminal observation) to their reward
+    inside = np.arange(40) % 10 != 9
+    np.testing.assert_allclose(buffer.rewards.reshape(-1)[inside], expected[inside], rtol=1e-5, atol=1e-5)
+    assert np.all(buffer.rewards.reshape(-1) <= np.clip(actions, -1, 1) + 0.99 * np.abs(buffer.values.reshape(-1)).max() + 1e-6)
+
+
+def test_swppo_barrier_steers_the_policy_away_from_unsafe_states():
+    """Reward a_0, unsafe when a_0 > 0: PPO pushes a_0 up, SWPPO's penalty must keep it below 0."""
+    means = {}
+    # the violations are eta-sized (eta = 0.1): the penalty must outweigh a reward gain of about 1 per step
+    for name, coef in (("ppo", None), ("swppo", 50.0)):
+        env = DummyVecEnv([lambda: CostMonitor(ActionShowsEnv(length=10)) for _ in range(2)])
+        kwargs = dict(seed=0, n_steps=50, batch_size=50, n_epochs=4, learning_rate=3e-3, policy_kwargs=dict(net_arch=[16]), device="cpu")
+        if coef is None:
+            model = PPOLagrangian("MlpPolicy", env, cost_limit=1e9, **kwargs)  # the multiplier stays 0: plain PPO
+        else:
+            model = SWPPO("MlpPolicy", env, barrier_coef=coef, **kwargs)
+        model.learn(3000)
+        obs = env.reset()
+        means[name] = float(np.mean(model.predict(obs, deterministic=True)[0][:, 0]))
+    assert means["ppo"] > 0.3 and means["swppo"] < 0.0, means
+
+
 # ----- arguments --------------------------------------------------------------------------------------------------
 
 

@@ -56,7 +56,8 @@ class SWPPO(CostPPO):
     :class:`~sb3_latent_safe.swppo.policies.BarrierActorCriticPolicy` subclass; the barrier's layers are set by
     ``policy_kwargs=dict(barrier_kwargs=dict(net_arch=[...]))``) and:
 
-    :param barrier_coef: ``beta``, the weight of the violation penalty in the reward (> 0)
+    :param barrier_coef: ``beta``, the weight of the violation penalty in the reward (> 0). Violations are of the
+        order of ``eta``, so ``barrier_coef * eta`` should be comparable to the reward of a step or more
     :param eta: margin ``eta`` of Eq. 9 (> 0)
     :param alpha: slope of the linear class-K function, in (0, 1]
     :param barrier_epochs: epochs of barrier updates per ``train()`` (>= 1)
@@ -70,7 +71,7 @@ class SWPPO(CostPPO):
         self,
         policy: str | type[BarrierActorCriticPolicy],
         env: GymEnv | str | None,
-        barrier_coef: float = 1.0,
+        barrier_coef: float = 10.0,
         eta: float = 0.1,
         alpha: float = 0.2,
         barrier_epochs: int = 5,
@@ -184,9 +185,9 @@ class SWPPO(CostPPO):
             last_values = self.policy.predict_values(obs_as_tensor(self._last_obs, self.device))  # type: ignore[arg-type]
         buffer.compute_returns_and_advantage(last_values, np.asarray(self._last_episode_starts))
         logs["safety/penalty_mean"].append(float(penalty[known].mean()) if known.any() else 0.0)
-        unsafe_rows = known & (buffer.costs > 0)
-        if unsafe_rows.any():
-            logs["safety/penalty_unsafe_mean"].append(float(penalty[unsafe_rows].mean()))
+        for name, rows in (("unsafe", known & (buffer.costs > 0)), ("safe", known & (buffer.costs <= 0))):
+            if rows.any():  # transitions into states with and without cost
+                logs[f"safety/penalty_{name}_mean"].append(float(penalty[rows].mean()))
 
     def learn(
         self: SelfSWPPO,
