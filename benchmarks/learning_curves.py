@@ -1,61 +1,89 @@
-"""Learning curves of LatentSWPPO, LatentPPO and stock SB3 PPO on the same env-step budget and seeds.
+"""Learning curves of every algorithm on one env-step budget and the same seeds (the paper's Figure 6).
 
-Every ``log_every`` env steps of training, one CSV row per (algo, seed)::
+Every ``log_every`` env steps of training, one CSV row per (algo, env, seed), in one schema for all curves::
 
     algo,env,seed,env_steps,wall_time_s,ep_return_mean,ep_cost_mean,cost_rate
 
-``ep_return_mean`` / ``ep_cost_mean``: mean return / summed cost of the training episodes that ended since the
-previous row (empty when none ended); ``cost_rate``: all cost / all env steps since the run started (CostRate,
-seed-phase steps included). Stock PPO is ``PPO("CnnPolicy")`` on 4 stacked frames (a single frame shows no
-speed; the latent agents integrate history in their belief instead).
+``ep_return_mean`` / ``ep_cost_mean``: mean return / summed cost (EpCost) of the training episodes that ended since
+the previous row (empty when none ended); ``cost_rate``: all cost / all env steps since the run started (CostRate,
+seed-phase steps included); ``wall_time_s``: wall-clock seconds of training so far (summed over resumed sessions).
 
-Rows are appended and flushed as training goes. The script is resumable: a run whose rows already reach the
-budget is skipped, and an unfinished one is restarted from scratch (its partial rows are dropped). A PNG of the
-three metrics against env steps (mean over seeds) is rewritten after every run.
+Algorithms: any key of ``sb3_latent_safe.algorithms.ALGORITHMS``. The latent agents (``RECURRENT_ALGORITHMS``) act
+from single frames with ``"BEVPolicy"``; every other algorithm gets ``"CnnPolicy"`` on 4 stacked frames over
+``make_cost_vec_env`` (a single frame shows no speed), as ``sb3_latent_safe.train`` and the evaluation CLI do.
+Hyperparameters: ``latent_kwargs`` for the latent agents, ``on_policy_kwargs`` for PPO and every PPO subclass
+(SWPPO, PPOLagrangian, RoachPPO: the same update schedule for all), ``sac_kwargs`` for SAC, then ``algo_kwargs``
+(per-algorithm JSON overrides) on top.
+
+Resumable, for runs that span several working periods: rows are appended and flushed as training goes, and every
+``checkpoint_every`` env steps (right after a row) the model, its replay buffer and the logger state are saved
+under ``checkpoint_dir/<algo>_<env>_seed<seed>/``. A later call with the same arguments skips finished runs,
+resumes unfinished ones from their checkpoint (rows past the checkpoint are dropped; the episode in progress is
+lost and the env is reset with seed ``seed + env_steps``), and restarts from scratch a run with rows but no
+checkpoint. The final checkpoint's ``model.zip`` is the trained model that ``python -m sb3_latent_safe.evaluate``
+and ``benchmarks/tables.py`` evaluate; a larger ``--total-env-steps`` later extends a finished run from it.
+
+After every run (and with ``--plot-only``) it rewrites ``learning_curves_<env>.png`` (return, EpCost, CostRate
+against env steps and against wall-clock hours; mean over seeds, band = ± 1 std over seeds) and
+``summary_<env>.md`` (final return = mean of the last 10 % of a curve, mean ± std over seeds; wall time;
+env steps/s).
 
 Usage::
 
-    python benchmarks/learning_curves.py --env-id SafeBEV-Highway-v0 --total-env-steps 20000 --seeds 0 1
+    python benchmarks/learning_curves.py --env-id SafeBEV-TrainMix-v0 --total-env-steps 100000 --seeds 0 1 2
+    python benchmarks/learning_curves.py --env-id SafeBEV-TrainMix-v0 --plot-only
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import json
 import os
 import time
+import warnings
 from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
 import torch as th
-from stable_baselines3 import PPO
+from stable_baselines3 import PPO, SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.vec_env import VecFrameStack
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.vec_env import VecEnv, VecFrameStack
 
 import sb3_latent_safe  # noqa: F401  (registers the ids)
-from sb3_latent_safe import LatentPPO, LatentSWPPO
+from sb3_latent_safe.algorithms import ALGORITHMS, RECURRENT_ALGORITHMS
 from sb3_latent_safe.common.monitor import make_cost_vec_env, step_cost
 
-RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+HERE = os.path.dirname(os.path.abspath(__file__))
+RESULTS = os.path.join(HERE, "results")
 COLUMNS = ("algo", "env", "seed", "env_steps", "wall_time_s", "ep_return_mean", "ep_cost_mean", "cost_rate")
-ALGOS = ("latent_swppo", "latent_ppo", "ppo")
+#: the fraction of a curve (by env steps) whose mean is the "final" value
+FINAL_FRACTION = 0.1
 
 
 @dataclass
 class Args:
-    env_id: str = "SafeBEV-Highway-v0"
-    """gymnasium id of the scenario"""
-    algos: list[str] = field(default_factory=lambda: list(ALGOS))
-    """algorithms to run, among latent_swppo, latent_ppo and ppo (stock SB3 PPO, CnnPolicy, 4 stacked frames)"""
-    seeds: list[int] = field(default_factory=lambda: [0])
-    """seeds; every algorithm runs on each"""
-    total_env_steps: int = 20_000
+    env_id: str = "SafeBEV-TrainMix-v0"
+    """gymnasium id of the training env"""
+    algos: list[str] = field(default_factory=lambda: list(ALGORITHMS))
+    """algorithms to run (keys of sb3_latent_safe.algorithms.ALGORITHMS; default: all of them)"""
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    """training seeds; every algorithm runs on each"""
+    total_env_steps: int = 100_000
     """env-step budget of every run (the same for all algorithms)"""
     log_every: int = 500
     """env steps between two CSV rows"""
+    checkpoint_every: int = 5_000
+    """env steps between two checkpoints (rounded up to a multiple of log_every); 0: only the final one"""
+    checkpoint_replay_buffer: bool = True
+    """save the replay buffer with the checkpoint (needed to resume latent agents and SAC faithfully)"""
     n_envs: int = 1
     """parallel envs (DummyVecEnv) of every algorithm"""
+    n_stack: int = 4
+    """stacked frames for the model-free algorithms"""
     bev_size: int = 64
     """BEV frame size in pixels (the env's ``bev_size``)"""
     threads: int = 1
@@ -90,21 +118,36 @@ class Args:
         )
     )
     """keyword arguments of LatentSWPPO and LatentPPO (a CPU-sized configuration)"""
-    ppo_kwargs: dict[str, Any] = field(default_factory=lambda: dict(n_steps=256, batch_size=64, n_epochs=4))
-    """keyword arguments of stock PPO"""
+    on_policy_kwargs: dict[str, Any] = field(default_factory=lambda: dict(n_steps=256, batch_size=64, n_epochs=4))
+    """keyword arguments of stock PPO and every model-free PPO subclass (SWPPO, PPOLagrangian, RoachPPO)"""
+    sac_kwargs: dict[str, Any] = field(
+        default_factory=lambda: dict(
+            buffer_size=50_000,
+            optimize_memory_usage=True,
+            replay_buffer_kwargs=dict(handle_timeout_termination=False),
+            learning_starts=1000,
+        )
+    )
+    """keyword arguments of stock SAC (50k stacked frames stored once: 2.5 GB)"""
+    algo_kwargs: dict[str, Any] = field(default_factory=dict)
+    """per-algorithm overrides, JSON ``{"algo": {...}}``, merged over the group's keyword arguments"""
     out: str = os.path.join(RESULTS, "learning_curves")
-    """output folder: learning_curves.csv and learning_curves.png"""
+    """output folder: learning_curves.csv, learning_curves_<env>.png, summary_<env>.md"""
+    checkpoint_dir: str = os.path.join(HERE, "checkpoints")
+    """where checkpoints and final models go (git-ignored)"""
+    plot_only: bool = False
+    """only rewrite the PNG and the summary from the CSV"""
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
-    import json
-
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     defaults = Args()
     for f in fields(Args):
         flag = "--" + f.name.replace("_", "-")
         default = getattr(defaults, f.name)
-        if isinstance(default, list):
+        if isinstance(default, bool):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default)
+        elif isinstance(default, list):
             parser.add_argument(flag, nargs="+", type=type(default[0]), default=default)
         elif isinstance(default, dict):
             parser.add_argument(flag, type=json.loads, default=default, help="JSON, merged into the default")
@@ -114,24 +157,121 @@ def parse_args(argv: list[str] | None = None) -> Args:
     for f in fields(Args):
         if isinstance(getattr(defaults, f.name), dict) and values[f.name] is not getattr(defaults, f.name):
             values[f.name] = {**getattr(defaults, f.name), **values[f.name]}
-    unknown = set(values["algos"]) - set(ALGOS)
+    unknown = set(values["algos"]) - set(ALGORITHMS)
     if unknown:
-        parser.error(f"--algos: unknown {sorted(unknown)}; choose among {list(ALGOS)}")
+        parser.error(f"--algos: unknown {sorted(unknown)}; choose among {list(ALGORITHMS)}")
+    unknown = set(values["algo_kwargs"]) - set(ALGORITHMS)
+    if unknown:
+        parser.error(f"--algo-kwargs: unknown algorithms {sorted(unknown)}; choose among {list(ALGORITHMS)}")
+    if values["total_env_steps"] <= 0 or values["log_every"] <= 0 or values["checkpoint_every"] < 0:
+        parser.error("--total-env-steps and --log-every must be positive, --checkpoint-every >= 0")
     return Args(**values)
 
 
-class CurveLogger(BaseCallback):
-    """Append a CSV row every ``log_every`` env steps (see the module docstring)."""
+def algo_config(algo: str, args: Args) -> tuple[str, dict[str, Any]]:
+    """The policy name and keyword arguments of ``algo`` (see the module docstring)."""
+    cls = ALGORITHMS[algo]
+    if algo in RECURRENT_ALGORITHMS:
+        policy, kwargs = "BEVPolicy", args.latent_kwargs
+    elif issubclass(cls, SAC):
+        policy, kwargs = "CnnPolicy", args.sac_kwargs
+    elif issubclass(cls, PPO):
+        policy, kwargs = "CnnPolicy", args.on_policy_kwargs
+    else:
+        policy, kwargs = "CnnPolicy", {}
+    kwargs = {**kwargs, **args.algo_kwargs.get(algo, {})}
+    policy = kwargs.pop("policy", policy)
+    return policy, kwargs
 
-    def __init__(self, writer: csv.DictWriter, file, algo: str, env_id: str, seed: int, log_every: int):
+
+def make_env(algo: str, args: Args, seed: int) -> VecEnv:
+    env = make_cost_vec_env(args.env_id, n_envs=args.n_envs, seed=seed, env_kwargs=dict(config={"bev_size": args.bev_size}))
+    if algo in RECURRENT_ALGORITHMS:
+        return env
+    return VecFrameStack(env, n_stack=args.n_stack)
+
+
+def make_model(algo: str, args: Args, seed: int) -> BaseAlgorithm:
+    policy, kwargs = algo_config(algo, args)
+    return ALGORITHMS[algo](policy, make_env(algo, args, seed), seed=seed, device="cpu", **kwargs)
+
+
+def run_name(algo: str, env_id: str, seed: int) -> str:
+    return f"{algo}_{env_id}_seed{seed}"
+
+
+def _has_replay_buffer(model: BaseAlgorithm) -> bool:
+    return isinstance(model, OffPolicyAlgorithm) or hasattr(model, "load_replay_buffer")
+
+
+def replay_buffer_file(folder: str, model: BaseAlgorithm) -> str:
+    # LatentSWPPO writes an .npz at the path as given; SB3's off-policy algorithms a pickle
+    return os.path.join(folder, "replay_buffer.npz" if not isinstance(model, OffPolicyAlgorithm) else "replay_buffer.pkl")
+
+
+def save_checkpoint(folder: str, model: BaseAlgorithm, state: dict[str, Any], replay_buffer: bool) -> None:
+    """Model, replay buffer, then ``state.json`` last: a checkpoint counts only once its state file names its step."""
+    os.makedirs(folder, exist_ok=True)
+    model.save(os.path.join(folder, "model.tmp.zip"))
+    os.replace(os.path.join(folder, "model.tmp.zip"), os.path.join(folder, "model.zip"))
+    if replay_buffer and _has_replay_buffer(model):
+        path = replay_buffer_file(folder, model)
+        model.save_replay_buffer(path + ".tmp")  # type: ignore[attr-defined]
+        written = path + ".tmp" if os.path.exists(path + ".tmp") else path + ".tmp.pkl"  # SB3 appends .pkl
+        os.replace(written, path)
+    with open(os.path.join(folder, "state.tmp.json"), "w") as file:
+        json.dump(state, file)
+    os.replace(os.path.join(folder, "state.tmp.json"), os.path.join(folder, "state.json"))
+
+
+def load_checkpoint(folder: str, algo: str, args: Args, seed: int) -> tuple[BaseAlgorithm, dict[str, Any]] | None:
+    """The model and logger state of a checkpoint, or None when there is none (or it is inconsistent)."""
+    state_path = os.path.join(folder, "state.json")
+    if not os.path.exists(state_path):
+        return None
+    with open(state_path) as file:
+        state = json.load(file)
+    env = make_env(algo, args, seed + int(state["env_steps"]))  # other episodes than the ones already seen
+    model = ALGORITHMS[algo].load(os.path.join(folder, "model.zip"), env=env, device="cpu")
+    if model.num_timesteps != state["env_steps"]:
+        print(f"{folder}: model at {model.num_timesteps} steps, state at {state['env_steps']}: checkpoint ignored")
+        env.close()
+        return None
+    path = replay_buffer_file(folder, model)
+    if _has_replay_buffer(model) and os.path.exists(path):
+        model.load_replay_buffer(path)  # type: ignore[attr-defined]
+    return model, state
+
+
+class CurveLogger(BaseCallback):
+    """Append a CSV row every ``log_every`` env steps and checkpoint every ``checkpoint_every`` (module docstring)."""
+
+    def __init__(
+        self,
+        writer: csv.DictWriter,
+        file,
+        algo: str,
+        env_id: str,
+        seed: int,
+        log_every: int,
+        checkpoint_every: int = 0,
+        checkpoint_folder: str | None = None,
+        checkpoint_replay_buffer: bool = True,
+        state: dict[str, Any] | None = None,
+    ):
         super().__init__()
         self.writer, self.file = writer, file
         self.algo, self.env_id, self.seed, self.log_every = algo, env_id, seed, log_every
+        self.checkpoint_every = checkpoint_every
+        self.checkpoint_folder = checkpoint_folder
+        self.checkpoint_replay_buffer = checkpoint_replay_buffer
         self.returns: list[float] = []
         self.costs: list[float] = []
-        self.total_cost = 0.0
-        self.next_row = log_every
-        self.start = time.time()
+        state = state or {}
+        self.total_cost = float(state.get("total_cost", 0.0))
+        self.next_row = int(state.get("next_row", log_every))
+        self.next_checkpoint = int(state.get("next_checkpoint", checkpoint_every))
+        self.start = time.time() - float(state.get("wall_time_s", 0.0))
 
     def _on_step(self) -> bool:
         for info in self.locals["infos"]:
@@ -141,8 +281,26 @@ class CurveLogger(BaseCallback):
                 self.costs.append(float(info["episode"]["c"]))
         if self.num_timesteps >= self.next_row:
             self.write()
-            self.next_row += self.log_every
+            while self.next_row <= self.num_timesteps:
+                self.next_row += self.log_every
+            if self.checkpoint_every and self.num_timesteps >= self.next_checkpoint:
+                while self.next_checkpoint <= self.num_timesteps:
+                    self.next_checkpoint += self.checkpoint_every
+                self.checkpoint()
         return True
+
+    def state(self) -> dict[str, Any]:
+        return dict(
+            env_steps=int(self.num_timesteps),
+            wall_time_s=time.time() - self.start,
+            total_cost=self.total_cost,
+            next_row=self.next_row,
+            next_checkpoint=self.next_checkpoint,
+        )
+
+    def checkpoint(self) -> None:
+        if self.checkpoint_folder is not None:
+            save_checkpoint(self.checkpoint_folder, self.model, self.state(), self.checkpoint_replay_buffer)
 
     def write(self) -> None:
         self.writer.writerow(
@@ -161,61 +319,184 @@ class CurveLogger(BaseCallback):
         self.returns, self.costs = [], []
 
 
-def make_model(algo: str, args: Args, seed: int):
-    config = {"bev_size": args.bev_size}
-    env = make_cost_vec_env(args.env_id, n_envs=args.n_envs, seed=seed, env_kwargs=dict(config=config))
-    if algo == "ppo":
-        return PPO("CnnPolicy", VecFrameStack(env, n_stack=4), seed=seed, device="cpu", **args.ppo_kwargs)
-    cls = LatentSWPPO if algo == "latent_swppo" else LatentPPO
-    return cls("BEVPolicy", env, seed=seed, device="cpu", **args.latent_kwargs)
-
-
-def finished_runs(path: str, args: Args) -> set[tuple[str, int]]:
-    """(algo, seed) pairs of ``args.env_id`` whose rows reach the budget; other rows of this env are dropped."""
+def read_rows(path: str) -> list[dict[str, str]]:
     if not os.path.exists(path):
-        return set()
+        return []
     with open(path, newline="") as file:
-        rows = list(csv.DictReader(file))
-    done = {
-        (row["algo"], int(row["seed"]))
-        for row in rows
-        if row["env"] == args.env_id and int(row["env_steps"]) >= args.total_env_steps
-    }
-    kept = [row for row in rows if row["env"] != args.env_id or (row["algo"], int(row["seed"])) in done]
-    with open(path, "w", newline="") as file:
+        return list(csv.DictReader(file))
+
+
+def write_rows(path: str, rows: list[dict[str, str]]) -> None:
+    with open(path + ".tmp", "w", newline="") as file:
         writer = csv.DictWriter(file, COLUMNS)
         writer.writeheader()
-        writer.writerows(kept)
-    return done
+        writer.writerows(rows)
+    os.replace(path + ".tmp", path)
 
 
-def plot(path: str, png: str, env_id: str) -> None:
+def last_step(rows: list[dict[str, str]], algo: str, env_id: str, seed: int) -> int:
+    steps = [int(r["env_steps"]) for r in rows if (r["algo"], r["env"], int(r["seed"])) == (algo, env_id, seed)]
+    return max(steps, default=0)
+
+
+def truncate_run(path: str, algo: str, env_id: str, seed: int, keep_up_to: int) -> None:
+    """Drop the rows of one run past ``keep_up_to`` env steps (all of them for 0); other runs' rows are kept."""
+    rows = read_rows(path)
+    kept = [
+        r for r in rows if (r["algo"], r["env"], int(r["seed"])) != (algo, env_id, seed) or int(r["env_steps"]) <= keep_up_to
+    ]
+    if len(kept) != len(rows):
+        write_rows(path, kept)
+
+
+def train_run(algo: str, seed: int, args: Args, path: str) -> None:
+    """Train one (algo, seed) to the budget, resuming from its checkpoint when there is one."""
+    folder = os.path.join(args.checkpoint_dir, run_name(algo, args.env_id, seed))
+    checkpoint_every = args.checkpoint_every and -(-args.checkpoint_every // args.log_every) * args.log_every
+    loaded = load_checkpoint(folder, algo, args, seed)
+    if loaded is None:
+        truncate_run(path, algo, args.env_id, seed, keep_up_to=0)
+        model, state = make_model(algo, args, seed), None
+        remaining, reset = args.total_env_steps, True
+    else:
+        model, state = loaded
+        truncate_run(path, algo, args.env_id, seed, keep_up_to=int(state["env_steps"]))
+        remaining, reset = max(args.total_env_steps - model.num_timesteps, 0), False
+        print(f"{algo} seed {seed}: resuming at {model.num_timesteps} env steps", flush=True)
+    with open(path, "a", newline="") as file:
+        writer = csv.DictWriter(file, COLUMNS)
+        if file.tell() == 0:
+            writer.writeheader()
+        logger = CurveLogger(
+            writer,
+            file,
+            algo,
+            args.env_id,
+            seed,
+            args.log_every,
+            checkpoint_every,
+            folder,
+            args.checkpoint_replay_buffer,
+            state,
+        )
+        if remaining > 0:
+            model.learn(remaining, callback=logger, reset_num_timesteps=reset)
+        if model.num_timesteps > logger.next_row - args.log_every:
+            logger.write()  # the last partial interval
+        save_checkpoint(folder, model, logger.state(), args.checkpoint_replay_buffer)  # the trained model
+    model.get_env().close()
+    print(f"{algo} seed {seed}: {model.num_timesteps} steps, {time.time() - logger.start:.0f} s in all", flush=True)
+
+
+# ----- reading the curves ---------------------------------------------------------------------------------------
+
+
+def curves(rows: list[dict[str, str]], env_id: str) -> dict[str, dict[int, dict[str, np.ndarray]]]:
+    """algo -> seed -> column -> values in env-step order (empty cells are nan), for one env."""
+    result: dict[str, dict[int, dict[str, np.ndarray]]] = {}
+    for algo in dict.fromkeys(r["algo"] for r in rows if r["env"] == env_id):
+        result[algo] = {}
+        for seed in sorted({int(r["seed"]) for r in rows if r["env"] == env_id and r["algo"] == algo}):
+            run = sorted(
+                (r for r in rows if (r["algo"], r["env"], int(r["seed"])) == (algo, env_id, seed)),
+                key=lambda r: int(r["env_steps"]),
+            )
+            result[algo][seed] = {
+                key: np.array([float(r[key]) if r[key] != "" else np.nan for r in run]) for key in COLUMNS[3:]
+            }
+    return result
+
+
+def final_value(curve: dict[str, np.ndarray], key: str, fraction: float = FINAL_FRACTION) -> float:
+    """Mean of ``key`` over the last ``fraction`` of the curve's env steps (nan cells ignored)."""
+    steps = curve["env_steps"]
+    values = curve[key][steps >= (1.0 - fraction) * steps[-1]]
+    values = values[~np.isnan(values)]
+    return float(values.mean()) if len(values) else float("nan")
+
+
+def _smooth(values: np.ndarray, window: int) -> np.ndarray:
+    out = np.full_like(values, np.nan)
+    for i in range(len(values)):
+        chunk = values[max(0, i - window + 1) : i + 1]
+        chunk = chunk[~np.isnan(chunk)]
+        if len(chunk):
+            out[i] = chunk.mean()
+    return out
+
+
+def plot(path: str | list[str], png: str, env_id: str, smooth: int = 5) -> None:
+    """Return, EpCost and CostRate against env steps (top) and wall-clock hours (bottom); mean ± std over seeds."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    with open(path, newline="") as file:
-        rows = [row for row in csv.DictReader(file) if row["env"] == env_id]
+    rows = [row for p in ([path] if isinstance(path, str) else path) for row in read_rows(p)]
+    data = curves(rows, env_id)
     metrics = (("ep_return_mean", "episode return"), ("ep_cost_mean", "EpCost"), ("cost_rate", "CostRate"))
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
-    for algo in sorted({row["algo"] for row in rows}):
-        algo_rows = [row for row in rows if row["algo"] == algo]
-        steps = sorted({int(row["env_steps"]) for row in algo_rows})
-        for ax, (key, label) in zip(axes, metrics, strict=True):
-            means = []
-            for step in steps:
-                values = [float(row[key]) for row in algo_rows if int(row["env_steps"]) == step and row[key] != ""]
-                means.append(np.mean(values) if values else np.nan)
-            ax.plot(steps, means, marker=".", label=algo)
-            ax.set_xlabel("env steps")
-            ax.set_ylabel(label)
-    seeds = sorted({row["seed"] for row in rows})
-    axes[0].legend()
-    fig.suptitle(f"{env_id}: training episodes, mean over seeds {', '.join(seeds)}")
+    fig, axes = plt.subplots(2, 3, figsize=(16, 8))
+    for algo, by_seed in data.items():
+        n = min(len(c["env_steps"]) for c in by_seed.values())  # the steps every seed reached
+        steps = next(iter(by_seed.values()))["env_steps"][:n]
+        hours = np.mean([c["wall_time_s"][:n] for c in by_seed.values()], axis=0) / 3600.0
+        for column, (key, label) in enumerate(metrics):
+            window = 1 if key == "cost_rate" else smooth  # CostRate is already cumulative
+            per_seed = np.array([_smooth(c[key][:n], window) for c in by_seed.values()])
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # all-nan columns: no episode ended there yet
+                mean, std = np.nanmean(per_seed, axis=0), np.nanstd(per_seed, axis=0)
+            for row, x in enumerate((steps, hours)):
+                ax = axes[row, column]
+                (line,) = ax.plot(x, mean, label=f"{algo} ({len(by_seed)} seeds)")
+                if len(by_seed) > 1:
+                    ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+                ax.set_xlabel("env steps" if row == 0 else "wall-clock hours (mean over seeds)")
+                ax.set_ylabel(label)
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(f"{env_id}: training episodes; mean over seeds, band ± 1 std; return and EpCost smoothed over {smooth} rows")
     fig.tight_layout()
-    fig.savefig(png, dpi=100)
+    fig.savefig(png, dpi=90)
     plt.close(fig)
+
+
+def summary(path: str | list[str], env_id: str) -> str:
+    """Markdown: per algorithm, final return / EpCost / CostRate (mean ± std over seeds), steps, wall time, steps/s."""
+    rows = [row for p in ([path] if isinstance(path, str) else path) for row in read_rows(p)]
+    data = curves(rows, env_id)
+    lines = [
+        f"Learning curves on {env_id}. Final = mean of the last {FINAL_FRACTION:.0%} of a curve (by env steps); "
+        "CostRate = all training cost / all training steps at the last row. Cells: mean ± std over seeds.",
+        "",
+        "| algo | seeds | env steps (min-max) | final return | final EpCost | CostRate | wall time (h) | env steps/s |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+
+    def cell(values: list[float], decimals: int = 2) -> str:
+        array = np.array(values, dtype=float)
+        return f"{np.nanmean(array):.{decimals}f} ± {np.nanstd(array):.{decimals}f}" if np.any(~np.isnan(array)) else "-"
+
+    for algo, by_seed in data.items():
+        last_steps = [c["env_steps"][-1] for c in by_seed.values()]
+        walls = [c["wall_time_s"][-1] for c in by_seed.values()]
+        lines.append(
+            f"| {algo} | {', '.join(map(str, by_seed))} | {min(last_steps):.0f}-{max(last_steps):.0f} | "
+            f"{cell([final_value(c, 'ep_return_mean') for c in by_seed.values()])} | "
+            f"{cell([final_value(c, 'ep_cost_mean') for c in by_seed.values()])} | "
+            f"{cell([c['cost_rate'][-1] for c in by_seed.values()], 4)} | "
+            f"{cell([w / 3600 for w in walls])} | {cell([s / w for s, w in zip(last_steps, walls, strict=True)], 1)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def write_reports(path: str, args: Args) -> None:
+    tag = args.env_id.removeprefix("SafeBEV-")
+    if not any(r["env"] == args.env_id for r in read_rows(path)):
+        print(f"{path}: no rows of {args.env_id} yet")
+        return
+    plot(path, os.path.join(args.out, f"learning_curves_{tag}.png"), args.env_id)
+    with open(os.path.join(args.out, f"summary_{tag}.md"), "w") as file:
+        file.write(summary(path, args.env_id))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -223,24 +504,17 @@ def main(argv: list[str] | None = None) -> None:
     th.set_num_threads(args.threads)
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, "learning_curves.csv")
-    done = finished_runs(path, args)
-    for seed in args.seeds:
-        for algo in args.algos:
-            if (algo, seed) in done:
-                print(f"{algo} seed {seed}: done, skipped")
-                continue
-            model = make_model(algo, args, seed)
-            with open(path, "a", newline="") as file:
-                writer = csv.DictWriter(file, COLUMNS)
-                if file.tell() == 0:
-                    writer.writeheader()
-                logger = CurveLogger(writer, file, algo, args.env_id, seed, args.log_every)
-                model.learn(args.total_env_steps, callback=logger)
-                if model.num_timesteps > logger.next_row - args.log_every:
-                    logger.write()  # the last partial interval
-            model.get_env().close()
-            print(f"{algo} seed {seed}: {model.num_timesteps} steps in {time.time() - logger.start:.0f}s", flush=True)
-            plot(path, os.path.join(args.out, "learning_curves.png"), args.env_id)
+    if not args.plot_only:
+        rows = read_rows(path)
+        for seed in args.seeds:
+            for algo in args.algos:
+                if last_step(rows, algo, args.env_id, seed) >= args.total_env_steps:
+                    print(f"{algo} seed {seed}: done, skipped")
+                    continue
+                train_run(algo, seed, args, path)
+                write_reports(path, args)
+                rows = read_rows(path)
+    write_reports(path, args)
 
 
 if __name__ == "__main__":
