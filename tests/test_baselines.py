@@ -161,6 +161,21 @@ def test_save_load_exact(tmp_path, algo):
     loaded.learn(64)  # goes on training
 
 
+@pytest.mark.parametrize("algo", [PPOLagrangian, SWPPO])
+def test_discrete_actions(algo):
+    class Discrete(ToyCostEnv):
+        def __init__(self):
+            super().__init__()
+            self.action_space = spaces.Discrete(3)
+
+        def step(self, action):
+            return super().step(np.array([float(action) - 1.0, 0.0]))
+
+    model = algo("MlpPolicy", Discrete(), seed=0, **TOY)
+    model.learn(80)
+    assert model.num_timesteps == 80
+
+
 def test_algorithm_table_and_exports():
     assert ALGORITHMS["ppo_lagrangian"] is PPOLagrangian
     assert ALGORITHMS["roach_ppo"] is RoachPPO
@@ -462,3 +477,58 @@ def test_missing_cost_is_an_error():
     model = PPOLagrangian("MlpPolicy", DummyVecEnv([NoCost]), **TOY)
     with pytest.raises(KeyError, match="cost"):
         model.learn(40)
+
+
+# ----- learning (slow) --------------------------------------------------------------------------------------------
+
+#: settings of the LaneKeep learning tests: 32 px frames, 4 stacked, a small CNN, 4 envs
+LEARN = dict(
+    n_steps=128,
+    batch_size=128,
+    n_epochs=4,
+    learning_rate=3e-4,
+    ent_coef=0.0,
+    policy_kwargs=dict(
+        net_arch=[64], features_extractor_class=BEVCNN, features_extractor_kwargs=dict(features_dim=128, channels=(16, 32, 32))
+    ),
+    device="cpu",
+)
+LEARN_ALGO_KWARGS = {
+    PPOLagrangian: dict(cost_limit=20.0),
+    RoachPPO: dict(),
+    SWPPO: dict(),
+}
+LEARN_STEPS = 10_000
+EVAL_SEEDS = (0, 1, 2)
+
+
+def lanekeep_return(model, seed: int) -> tuple[float, float]:
+    env = lanekeep(n_envs=1, seed=seed, n_stack=4)
+    obs, done, total, cost = env.reset(), False, 0.0, 0.0
+    while not done:
+        action, _ = model.predict(obs, deterministic=True)
+        obs, reward, dones, infos = env.step(action)
+        total, cost, done = total + float(reward[0]), cost + float(infos[0]["cost"]), bool(dones[0])
+    env.close()
+    return total, cost
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ALGOS)
+def test_learns_lanekeep_better_than_the_zero_action_driver(algo):
+    from sb3_latent_safe.envs.scripted import ScriptedDriver, ZeroDriver, run_episode
+
+    th.manual_seed(0)
+    model = algo("CnnPolicy", lanekeep(n_envs=4, seed=0, n_stack=4), seed=0, **LEARN, **LEARN_ALGO_KWARGS[algo])
+    model.learn(LEARN_STEPS)
+    results = [lanekeep_return(model, seed) for seed in EVAL_SEEDS]
+    agent, agent_cost = np.mean([r for r, _ in results]), np.mean([c for _, c in results])
+    env = gym.make("SafeBEV-LaneKeep-v0", config=SMALL_FRAMES)
+    zero = np.mean([run_episode(env, ZeroDriver(env), seed)["return"] for seed in EVAL_SEEDS])
+    scripted = np.mean([run_episode(env, ScriptedDriver(env), seed)["return"] for seed in EVAL_SEEDS])
+    env.close()
+    print(
+        f"{algo.__name__} after {LEARN_STEPS} steps, LaneKeep over eval seeds {EVAL_SEEDS}: agent {agent:.1f} "
+        f"(episode cost {agent_cost:.1f}), zero-action {zero:.1f}, scripted {scripted:.1f}"
+    )
+    assert agent > 2 * zero, (agent, zero, scripted)

@@ -193,6 +193,12 @@ class CostPPO(PPO):
     def _before_update(self, logs: dict[str, list[float]]) -> None:
         """Work on the whole rollout before the PPO epochs (buffer arrays still ``(n_steps, n_envs)``)."""
 
+    def _actions(self, data: CostRolloutBufferSamples) -> th.Tensor:
+        """The minibatch's actions as the policy takes them (discrete actions as long integers, as PPO does)."""
+        if isinstance(self.action_space, spaces.Discrete):
+            return data.actions.long().flatten()
+        return data.actions
+
     def _minibatch_loss(
         self, data: CostRolloutBufferSamples, clip_range: float, clip_range_vf: float | None
     ) -> tuple[th.Tensor, dict[str, th.Tensor]]:
@@ -201,7 +207,7 @@ class CostPPO(PPO):
 
         :return: the loss and its terms (logged under ``train/``; ``approx_kl`` decides ``target_kl``'s early stop)
         """
-        values, log_prob, entropy = self.policy.evaluate_actions(data.observations, data.actions)
+        values, log_prob, entropy = self.policy.evaluate_actions(data.observations, self._actions(data))
         terms = ppo_loss(
             values.flatten(), log_prob, entropy, data, data.advantages, clip_range, clip_range_vf, self.normalize_advantage
         )

@@ -163,7 +163,7 @@ class PPOLagrangian(CostPPO):
     def _minibatch_loss(
         self, data: CostRolloutBufferSamples, clip_range: float, clip_range_vf: float | None
     ) -> tuple[th.Tensor, dict[str, th.Tensor]]:
-        values, cost_values, log_prob, entropy = self.policy.evaluate_actions_and_costs(data.observations, data.actions)
+        values, cost_values, log_prob, entropy = self.policy.evaluate_actions_and_costs(data.observations, self._actions(data))
         lam = self.lagrangian
         advantages = (data.advantages - lam * data.cost_advantages) / (1.0 + lam)
         terms = ppo_loss(values, log_prob, entropy, data, advantages, clip_range, clip_range_vf, self.normalize_advantage)
