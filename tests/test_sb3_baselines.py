@@ -36,3 +36,32 @@ def test_stock_sac_cnn_runs(env_id):
     assert model.num_timesteps == 200 and callback.total_steps == 200
     assert model.replay_buffer.size() == 200
     env.close()
+
+
+def test_sac_replay_buffer_of_the_shipped_settings_fits_in_memory():
+    # SB3's default SAC buffer (1e6 transitions, observations and next observations) of 4 stacked 64x64x3 frames
+    # needs 98 GB; the shipped zoo settings store each frame once in a buffer that fits a 24 GiB machine.
+    import pathlib
+
+    import numpy as np
+    import yaml
+
+    conf = yaml.safe_load((pathlib.Path(__file__).parents[1] / "zoo_hyperparams" / "sac.yml").read_text())["default"]
+    env = VecFrameStack(make_cost_vec_env("SafeBEV-Highway-v0", n_envs=1, seed=0), n_stack=conf["frame_stack"])
+    frame_bytes = int(np.prod(env.observation_space.shape))  # uint8
+    assert 1_000_000 * 2 * frame_bytes > 24 * 2**30
+    model = SAC(
+        "CnnPolicy",
+        env,
+        buffer_size=conf["buffer_size"],
+        optimize_memory_usage=conf["optimize_memory_usage"],
+        replay_buffer_kwargs=eval(conf["replay_buffer_kwargs"]),  # the zoo evaluates this string the same way
+        policy_kwargs=TINY_CNN,
+    )
+    buffer = model.replay_buffer
+    next_obs = getattr(buffer, "next_observations", None)  # absent with optimize_memory_usage
+    stored = buffer.observations.nbytes + (0 if next_obs is None else next_obs.nbytes)
+    assert buffer.observations.dtype == np.uint8
+    assert stored == conf["buffer_size"] * frame_bytes  # each frame once
+    assert stored < 8 * 2**30
+    env.close()
