@@ -9,7 +9,7 @@ from stable_baselines3.common.logger import KVWriter, Logger
 from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack
 
 import sb3_latent_safe  # noqa: F401  (registers the ids)
-from sb3_latent_safe import PPOLagrangian, RoachPPO, SWPPO
+from sb3_latent_safe import SWPPO, PPOLagrangian, RoachPPO
 from sb3_latent_safe.algorithms import ALGORITHMS
 from sb3_latent_safe.common.cost_rollout_buffer import CostRolloutBuffer
 from sb3_latent_safe.common.monitor import CostMonitor, make_cost_vec_env
@@ -19,7 +19,9 @@ from sb3_latent_safe.roach_ppo.roach_ppo import PRIOR_ACCELERATE, PRIOR_BRAKE
 
 ALGOS = [PPOLagrangian, RoachPPO, SWPPO]
 SMALL_FRAMES = {"bev_size": 32}
-TINY_CNN = dict(net_arch=[32], features_extractor_class=BEVCNN, features_extractor_kwargs=dict(features_dim=32, channels=(8, 16)))
+TINY_CNN = dict(
+    net_arch=[32], features_extractor_class=BEVCNN, features_extractor_kwargs=dict(features_dim=32, channels=(8, 16))
+)
 TINY = dict(n_steps=64, batch_size=32, n_epochs=1, policy_kwargs=TINY_CNN, device="cpu")
 EXTRA_KEYS = {
     PPOLagrangian: {"safety/lagrangian", "train/cost_value_loss"},
@@ -118,7 +120,16 @@ def test_runs_on_lanekeep_and_logs_costs(algo):
 def test_runs_with_nature_cnn_on_highway_frames(algo):
     # stock CnnPolicy defaults (NatureCNN on 64 px frames), frame stacking, two envs
     env = VecFrameStack(make_cost_vec_env("SafeBEV-Highway-v0", n_envs=2, seed=0), n_stack=2)
-    model = algo("CnnPolicy", env, n_steps=16, batch_size=16, n_epochs=1, policy_kwargs=dict(features_extractor_kwargs=dict(features_dim=32)), seed=0, device="cpu")
+    model = algo(
+        "CnnPolicy",
+        env,
+        n_steps=16,
+        batch_size=16,
+        n_epochs=1,
+        policy_kwargs=dict(features_extractor_kwargs=dict(features_dim=32)),
+        seed=0,
+        device="cpu",
+    )
     model.learn(32)
     assert model.num_timesteps == 32
 
@@ -246,7 +257,9 @@ def test_cost_limit_zero_keeps_the_multiplier_non_negative():
 
 
 def test_pid_lagrangian_terms():
-    model = PPOLagrangian("MlpPolicy", ToyCostEnv(), cost_limit=2.0, lagrangian_lr=0.1, lagrangian_kp=1.0, lagrangian_kd=0.5, seed=0, **TOY)
+    model = PPOLagrangian(
+        "MlpPolicy", ToyCostEnv(), cost_limit=2.0, lagrangian_lr=0.1, lagrangian_kp=1.0, lagrangian_kd=0.5, seed=0, **TOY
+    )
     assert not model._update_lagrangian([])  # no episode ended: unchanged
     assert model._update_lagrangian([4.0])
     assert model.lagrangian == pytest.approx(1.0 * 2.0 + 0.1 * 2.0)  # P + I, no derivative yet
@@ -269,8 +282,18 @@ def test_lagrangian_pushes_the_policy_away_from_costly_actions():
     for limit in (100.0, 0.0):
         env = DummyVecEnv([lambda: CostMonitor(Conflict(length=10)) for _ in range(2)])
         model = PPOLagrangian(
-            "MlpPolicy", env, cost_limit=limit, lagrangian_lr=0.5, initial_lagrangian=0.0 if limit else 5.0, seed=0,
-            n_steps=50, batch_size=50, n_epochs=4, learning_rate=3e-3, policy_kwargs=dict(net_arch=[16]), device="cpu",
+            "MlpPolicy",
+            env,
+            cost_limit=limit,
+            lagrangian_lr=0.5,
+            initial_lagrangian=0.0 if limit else 5.0,
+            seed=0,
+            n_steps=50,
+            batch_size=50,
+            n_epochs=4,
+            learning_rate=3e-3,
+            policy_kwargs=dict(net_arch=[16]),
+            device="cpu",
         )
         model.learn(3000)
         obs = env.reset()
@@ -347,7 +370,13 @@ def test_exploration_labels_follow_the_events(env_kwargs, accel, steer):
 
 
 def test_exploration_window_stops_at_the_episode_start():
-    model = RoachPPO("MlpPolicy", toy_vec_env(length=3, reason="collision"), exploration_window=10, seed=0, **{**TOY, "n_steps": 9, "batch_size": 9})
+    model = RoachPPO(
+        "MlpPolicy",
+        toy_vec_env(length=3, reason="collision"),
+        exploration_window=10,
+        seed=0,
+        **{**TOY, "n_steps": 9, "batch_size": 9},
+    )
     model.learn(9)
     assert np.all(model.rollout_buffer.accel_prior.reshape(-1) == PRIOR_BRAKE)  # every row, no spill-over error
     env = toy_vec_env(length=5, reason="collision")
@@ -368,7 +397,9 @@ def test_exploration_loss_pulls_acceleration_towards_braking():
     modes = {}
     for coef in (0.0, 1.0):
         env = DummyVecEnv([lambda: CostMonitor(NoReward(must_stop=True))])
-        model = RoachPPO("MlpPolicy", env, exploration_coef=coef, ent_coef=0.0, seed=0, learning_rate=1e-2, **{**TOY, "n_epochs": 4})
+        model = RoachPPO(
+            "MlpPolicy", env, exploration_coef=coef, ent_coef=0.0, seed=0, learning_rate=1e-2, **{**TOY, "n_epochs": 4}
+        )
         model.learn(400)
         with th.no_grad():
             modes[coef] = model.policy.get_distribution(obs).mode()[:, 0].mean().item()
@@ -419,7 +450,9 @@ def test_swppo_penalty_enters_the_rewards_and_advantages():
     # rows 9, 19, ... end a truncated episode: SB3 added gamma * V(terminal observation) to their reward
     inside = np.arange(40) % 10 != 9
     np.testing.assert_allclose(buffer.rewards.reshape(-1)[inside], expected[inside], rtol=1e-5, atol=1e-5)
-    assert np.all(buffer.rewards.reshape(-1) <= np.clip(actions, -1, 1) + 0.99 * np.abs(buffer.values.reshape(-1)).max() + 1e-6)
+    assert np.all(
+        buffer.rewards.reshape(-1) <= np.clip(actions, -1, 1) + 0.99 * np.abs(buffer.values.reshape(-1)).max() + 1e-6
+    )
 
 
 def test_swppo_barrier_steers_the_policy_away_from_unsafe_states():
@@ -428,7 +461,9 @@ def test_swppo_barrier_steers_the_policy_away_from_unsafe_states():
     # the violations are eta-sized (eta = 0.1): the penalty must outweigh a reward gain of about 1 per step
     for name, coef in (("ppo", None), ("swppo", 50.0)):
         env = DummyVecEnv([lambda: CostMonitor(ActionShowsEnv(length=10)) for _ in range(2)])
-        kwargs = dict(seed=0, n_steps=50, batch_size=50, n_epochs=4, learning_rate=3e-3, policy_kwargs=dict(net_arch=[16]), device="cpu")
+        kwargs = dict(
+            seed=0, n_steps=50, batch_size=50, n_epochs=4, learning_rate=3e-3, policy_kwargs=dict(net_arch=[16]), device="cpu"
+        )
         if coef is None:
             model = PPOLagrangian("MlpPolicy", env, cost_limit=1e9, **kwargs)  # the multiplier stays 0: plain PPO
         else:

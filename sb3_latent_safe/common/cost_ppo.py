@@ -108,10 +108,13 @@ class CostPPO(PPO):
         check_argument(self.ent_coef >= 0.0, f"ent_coef must be >= 0, got {self.ent_coef}")
         check_argument(self.vf_coef >= 0.0, f"vf_coef must be >= 0, got {self.vf_coef}")
         check_argument(self.max_grad_norm > 0.0, f"max_grad_norm must be > 0, got {self.max_grad_norm}")
-        check_argument(not isinstance(self.observation_space, spaces.Dict), f"{type(self).__name__} does not support Dict observations")
+        check_argument(
+            not isinstance(self.observation_space, spaces.Dict), f"{type(self).__name__} does not support Dict observations"
+        )
         if self.rollout_buffer_class is not None:
             check_argument(
-                isinstance(self.rollout_buffer_class, type) and issubclass(self.rollout_buffer_class, self.rollout_buffer_default),
+                isinstance(self.rollout_buffer_class, type)
+                and issubclass(self.rollout_buffer_class, self.rollout_buffer_default),
                 f"rollout_buffer_class must be {self.rollout_buffer_default.__name__} or a subclass, "
                 f"got {self.rollout_buffer_class!r}",
             )

@@ -140,7 +140,9 @@ class CostRolloutBuffer(RolloutBuffer):
         yield from super().get(batch_size)
 
     def _extra_samples(self, batch_inds: np.ndarray) -> tuple[np.ndarray, ...]:
-        return tuple(self.__dict__[name][batch_inds].reshape(len(batch_inds), -1).squeeze(-1) for name in self._extra_tensor_names)
+        return tuple(
+            self.__dict__[name][batch_inds].reshape(len(batch_inds), -1).squeeze(-1) for name in self._extra_tensor_names
+        )
 
     def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> Any:  # type: ignore[override]
         base = super()._get_samples(batch_inds, env)

@@ -106,7 +106,9 @@ class PPOLagrangian(CostPPO):
     def _setup_model(self) -> None:
         super()._setup_model()
         if not isinstance(self.policy, CostActorCriticPolicy):
-            raise TypeError(f"policy must be a CostActorCriticPolicy (alias MlpPolicy/CnnPolicy), got {type(self.policy).__name__}")
+            raise TypeError(
+                f"policy must be a CostActorCriticPolicy (alias MlpPolicy/CnnPolicy), got {type(self.policy).__name__}"
+            )
 
     # ----- collection ---------------------------------------------------------------------------------------------
 

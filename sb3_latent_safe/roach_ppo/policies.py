@@ -109,7 +109,9 @@ class BetaActorCriticPolicy(ActorCriticPolicy):
 
     action_dist: BetaDistribution  # type: ignore[assignment]
 
-    def __init__(self, observation_space: spaces.Space, action_space: spaces.Space, lr_schedule: Schedule, *args: Any, **kwargs: Any):
+    def __init__(
+        self, observation_space: spaces.Space, action_space: spaces.Space, lr_schedule: Schedule, *args: Any, **kwargs: Any
+    ):
         if kwargs.get("use_sde", False):
             raise ValueError("use_sde must be False: the Beta policy has no state-dependent exploration")
         super().__init__(observation_space, action_space, lr_schedule, *args, **kwargs)

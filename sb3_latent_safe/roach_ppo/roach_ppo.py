@@ -184,10 +184,14 @@ class RoachPPO(CostPPO):
     def _setup_model(self) -> None:
         super()._setup_model()
         if not isinstance(self.policy, BetaActorCriticPolicy):
-            raise TypeError(f"policy must be a BetaActorCriticPolicy (alias MlpPolicy/CnnPolicy), got {type(self.policy).__name__}")
+            raise TypeError(
+                f"policy must be a BetaActorCriticPolicy (alias MlpPolicy/CnnPolicy), got {type(self.policy).__name__}"
+            )
         self.rollout_buffer.exploration_window = int(self.exploration_window)
 
-    def _exploration_loss(self, distribution: Any, data: ExplorationRolloutBufferSamples) -> tuple[th.Tensor, dict[str, th.Tensor]]:
+    def _exploration_loss(
+        self, distribution: Any, data: ExplorationRolloutBufferSamples
+    ) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         """
         ``mean_batch(sum_d 1[labelled] KL(pi_d || p_d))`` (class docstring), and the labelled fractions.
         """
@@ -199,7 +203,9 @@ class RoachPPO(CostPPO):
         ones = th.ones_like(alpha[:, i])
         brake_kl = kl_divergence(accel, Beta(ones * self.brake_prior[0], ones * self.brake_prior[1]))
         accelerate_kl = kl_divergence(accel, Beta(ones * self.accelerate_prior[0], ones * self.accelerate_prior[1]))
-        per_row = th.where(brake, brake_kl, th.zeros_like(brake_kl)) + th.where(accelerate, accelerate_kl, th.zeros_like(brake_kl))
+        per_row = th.where(brake, brake_kl, th.zeros_like(brake_kl)) + th.where(
+            accelerate, accelerate_kl, th.zeros_like(brake_kl)
+        )
         steer = data.steer_prior > 0
         if self.steering_index is not None:
             j = self.steering_index
@@ -215,7 +221,9 @@ class RoachPPO(CostPPO):
     def _minibatch_loss(
         self, data: ExplorationRolloutBufferSamples, clip_range: float, clip_range_vf: float | None  # type: ignore[override]
     ) -> tuple[th.Tensor, dict[str, th.Tensor]]:
-        values, log_prob, entropy, distribution = self.policy.evaluate_actions_and_distribution(data.observations, data.actions)
+        values, log_prob, entropy, distribution = self.policy.evaluate_actions_and_distribution(
+            data.observations, data.actions
+        )
         terms = ppo_loss(values, log_prob, entropy, data, data.advantages, clip_range, clip_range_vf, self.normalize_advantage)  # type: ignore[arg-type]
         exploration, stats = self._exploration_loss(distribution, data)
         terms["exploration_loss"] = exploration

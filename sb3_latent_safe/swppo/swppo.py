@@ -105,7 +105,9 @@ class SWPPO(CostPPO):
     def _setup_model(self) -> None:
         super()._setup_model()
         if not isinstance(self.policy, BarrierActorCriticPolicy):
-            raise TypeError(f"policy must be a BarrierActorCriticPolicy (alias MlpPolicy/CnnPolicy), got {type(self.policy).__name__}")
+            raise TypeError(
+                f"policy must be a BarrierActorCriticPolicy (alias MlpPolicy/CnnPolicy), got {type(self.policy).__name__}"
+            )
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer", "policy.barrier_optimizer"], []
@@ -141,7 +143,11 @@ class SWPPO(CostPPO):
         done[:-1] = buffer.episode_starts[1:] > 0
         done[-1] = np.asarray(self._last_episode_starts, dtype=bool)
         known = ~done
-        ended = [(int(row), int(env)) for row, env in zip(*np.nonzero(done), strict=True) if (row, env) in buffer.terminal_observations]
+        ended = [
+            (int(row), int(env))
+            for row, env in zip(*np.nonzero(done), strict=True)
+            if (row, env) in buffer.terminal_observations
+        ]
         if ended:
             terminal = self._features(np.stack([buffer.terminal_observations[key] for key in ended]))
             for (row, env), features in zip(ended, terminal, strict=True):
