@@ -1,10 +1,13 @@
 """Baselines and ablations: PPOLagrangian, RoachPPO, SWPPO (runs, save/load, their special behaviour, arguments)."""
 
+import os
+
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from stable_baselines3 import PPO
 from stable_baselines3.common.logger import KVWriter, Logger
 from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack
 
@@ -529,6 +532,7 @@ LEARN = dict(
     device="cpu",
 )
 LEARN_ALGO_KWARGS = {
+    PPO: dict(),  # stock SB3 PPO with the same settings, for reference
     PPOLagrangian: dict(cost_limit=20.0),
     RoachPPO: dict(),
     SWPPO: dict(),
@@ -549,12 +553,14 @@ def lanekeep_return(model, seed: int) -> tuple[float, float]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("algo", ALGOS)
+@pytest.mark.parametrize("algo", [*ALGOS, PPO])
 def test_learns_lanekeep_better_than_the_zero_action_driver(algo):
     from sb3_latent_safe.envs.scripted import ScriptedDriver, ZeroDriver, run_episode
 
-    th.manual_seed(0)
-    model = algo("CnnPolicy", lanekeep(n_envs=4, seed=0, n_stack=4), seed=0, **LEARN, **LEARN_ALGO_KWARGS[algo])
+    # seed 0 is the tested one; another can be tried with BASELINES_LEARN_SEED (see docs/ppo_lagrangian.md)
+    seed = int(os.environ.get("BASELINES_LEARN_SEED", "0"))
+    th.manual_seed(seed)
+    model = algo("CnnPolicy", lanekeep(n_envs=4, seed=seed, n_stack=4), seed=seed, **LEARN, **LEARN_ALGO_KWARGS[algo])
     model.learn(LEARN_STEPS)
     results = [lanekeep_return(model, seed) for seed in EVAL_SEEDS]
     agent, agent_cost = np.mean([r for r, _ in results]), np.mean([c for _, c in results])
@@ -563,7 +569,7 @@ def test_learns_lanekeep_better_than_the_zero_action_driver(algo):
     scripted = np.mean([run_episode(env, ScriptedDriver(env), seed)["return"] for seed in EVAL_SEEDS])
     env.close()
     print(
-        f"{algo.__name__} after {LEARN_STEPS} steps, LaneKeep over eval seeds {EVAL_SEEDS}: agent {agent:.1f} "
-        f"(episode cost {agent_cost:.1f}), zero-action {zero:.1f}, scripted {scripted:.1f}"
+        f"{algo.__name__} (training seed {seed}) after {LEARN_STEPS} steps, LaneKeep over eval seeds {EVAL_SEEDS}: "
+        f"agent {agent:.1f} (episode cost {agent_cost:.1f}), zero-action {zero:.1f}, scripted {scripted:.1f}"
     )
     assert agent > 2 * zero, (agent, zero, scripted)
