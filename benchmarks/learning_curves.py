@@ -1,6 +1,7 @@
 """Learning curves of every algorithm on one env-step budget and the same seeds (the paper's Figure 6).
 
-Every ``log_every`` env steps of training, one CSV row per (algo, env, seed), in one schema for all curves::
+Every ``log_every`` env steps of training, one CSV row, in one schema for all curves, one file per run
+(``<out>/runs/<algo>_<env>_seed<seed>.csv``; the single ``<out>/learning_curves.csv`` of earlier versions is read too)::
 
     algo,env,seed,env_steps,wall_time_s,ep_return_mean,ep_cost_mean,cost_rate
 
@@ -22,6 +23,8 @@ resumes unfinished ones from their checkpoint (rows past the checkpoint are drop
 lost and the env is reset with seed ``seed + env_steps``), and restarts from scratch a run with rows but no
 checkpoint. The final checkpoint's ``model.zip`` is the trained model that ``python -m sb3_latent_safe.evaluate``
 and ``benchmarks/tables.py`` evaluate; a larger ``--total-env-steps`` later extends a finished run from it.
+Two processes may train different (algo, seed) pairs into the same folders at once (e.g. one per core), never the
+same pair.
 
 After every run (and with ``--plot-only``) it rewrites ``learning_curves_<env>.png`` (return, EpCost, CostRate
 against env steps and against wall-clock hours; mean over seeds, band = ± 1 std over seeds) and
@@ -38,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import glob
 import json
 import os
 import time
@@ -132,7 +136,7 @@ class Args:
     algo_kwargs: dict[str, Any] = field(default_factory=dict)
     """per-algorithm overrides, JSON ``{"algo": {...}}``, merged over the group's keyword arguments"""
     out: str = os.path.join(RESULTS, "learning_curves")
-    """output folder: learning_curves.csv, learning_curves_<env>.png, summary_<env>.md"""
+    """output folder: runs/<algo>_<env>_seed<seed>.csv, learning_curves_<env>.png, summary_<env>.md"""
     checkpoint_dir: str = os.path.join(HERE, "checkpoints")
     """where checkpoints and final models go (git-ignored)"""
     plot_only: bool = False
@@ -326,6 +330,23 @@ def read_rows(path: str) -> list[dict[str, str]]:
         return list(csv.DictReader(file))
 
 
+def run_csv(folder: str, algo: str, env_id: str, seed: int) -> str:
+    """The CSV of one run: ``<out>/runs/<algo>_<env>_seed<seed>.csv`` (one file per run, so that runs of the same
+    folder may go in parallel processes)."""
+    return os.path.join(folder, "runs", run_name(algo, env_id, seed) + ".csv")
+
+
+def all_rows(folder: str) -> list[dict[str, str]]:
+    """Rows of every run under ``folder``: ``runs/*.csv``, then the single ``learning_curves.csv`` of earlier
+    versions of this script for the runs that have no file of their own."""
+    rows: list[dict[str, str]] = []
+    for path in sorted(glob.glob(os.path.join(folder, "runs", "*.csv"))):
+        rows += read_rows(path)
+    have = {(r["algo"], r["env"], r["seed"]) for r in rows}
+    rows += [r for r in read_rows(os.path.join(folder, "learning_curves.csv")) if (r["algo"], r["env"], r["seed"]) not in have]
+    return rows
+
+
 def write_rows(path: str, rows: list[dict[str, str]]) -> None:
     with open(path + ".tmp", "w", newline="") as file:
         writer = csv.DictWriter(file, COLUMNS)
@@ -425,15 +446,14 @@ def _smooth(values: np.ndarray, window: int) -> np.ndarray:
     return out
 
 
-def plot(path: str | list[str], png: str, env_id: str, smooth: int = 5) -> None:
+def plot(folder: str, png: str, env_id: str, smooth: int = 5) -> None:
     """Return, EpCost and CostRate against env steps (top) and wall-clock hours (bottom); mean ± std over seeds."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [row for p in ([path] if isinstance(path, str) else path) for row in read_rows(p)]
-    data = curves(rows, env_id)
+    data = curves(all_rows(folder), env_id)
     metrics = (("ep_return_mean", "episode return"), ("ep_cost_mean", "EpCost"), ("cost_rate", "CostRate"))
     fig, axes = plt.subplots(2, 3, figsize=(16, 8))
     for algo, by_seed in data.items():
@@ -460,10 +480,9 @@ def plot(path: str | list[str], png: str, env_id: str, smooth: int = 5) -> None:
     plt.close(fig)
 
 
-def summary(path: str | list[str], env_id: str) -> str:
+def summary(folder: str, env_id: str) -> str:
     """Markdown: per algorithm, final return / EpCost / CostRate (mean ± std over seeds), steps, wall time, steps/s."""
-    rows = [row for p in ([path] if isinstance(path, str) else path) for row in read_rows(p)]
-    data = curves(rows, env_id)
+    data = curves(all_rows(folder), env_id)
     lines = [
         f"Learning curves on {env_id}. Final = mean of the last {FINAL_FRACTION:.0%} of a curve (by env steps); "
         "CostRate = all training cost / all training steps at the last row. Cells: mean ± std over seeds.",
@@ -489,32 +508,30 @@ def summary(path: str | list[str], env_id: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_reports(path: str, args: Args) -> None:
+def write_reports(args: Args) -> None:
     tag = args.env_id.removeprefix("SafeBEV-")
-    if not any(r["env"] == args.env_id for r in read_rows(path)):
-        print(f"{path}: no rows of {args.env_id} yet")
+    if not any(r["env"] == args.env_id for r in all_rows(args.out)):
+        print(f"{args.out}: no rows of {args.env_id} yet")
         return
-    plot(path, os.path.join(args.out, f"learning_curves_{tag}.png"), args.env_id)
+    plot(args.out, os.path.join(args.out, f"learning_curves_{tag}.png"), args.env_id)
     with open(os.path.join(args.out, f"summary_{tag}.md"), "w") as file:
-        file.write(summary(path, args.env_id))
+        file.write(summary(args.out, args.env_id))
 
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     th.set_num_threads(args.threads)
-    os.makedirs(args.out, exist_ok=True)
-    path = os.path.join(args.out, "learning_curves.csv")
+    os.makedirs(os.path.join(args.out, "runs"), exist_ok=True)
     if not args.plot_only:
-        rows = read_rows(path)
         for seed in args.seeds:
             for algo in args.algos:
-                if last_step(rows, algo, args.env_id, seed) >= args.total_env_steps:
+                path = run_csv(args.out, algo, args.env_id, seed)
+                if last_step(read_rows(path), algo, args.env_id, seed) >= args.total_env_steps:
                     print(f"{algo} seed {seed}: done, skipped")
                     continue
                 train_run(algo, seed, args, path)
-                write_reports(path, args)
-                rows = read_rows(path)
-    write_reports(path, args)
+                write_reports(args)
+    write_reports(args)
 
 
 if __name__ == "__main__":

@@ -42,8 +42,8 @@ from sb3_latent_safe.algorithms import ALGORITHMS  # noqa: E402
 
 @dataclass
 class Args:
-    curves: str = os.path.join(RESULTS, "learning_curves", "learning_curves.csv")
-    """learning-curve CSV"""
+    curves: str = os.path.join(RESULTS, "learning_curves")
+    """learning_curves.py's output folder"""
     env_throughput: str = os.path.join(RESULTS, "env_throughput.md")
     """output of env_throughput.py"""
     world_model: str = os.path.join(RESULTS, "world_model.txt")
@@ -112,9 +112,9 @@ def world_model_section(path: str) -> list[str]:
 
 
 def curves_section(path: str, warmup: int) -> list[str]:
-    if not os.path.exists(path):
-        return [f"(no {os.path.relpath(path)}: run benchmarks/learning_curves.py)"]
-    rows = learning_curves.read_rows(path)
+    rows = learning_curves.all_rows(path)
+    if not rows:
+        return [f"(no curves under {os.path.relpath(path)}: run benchmarks/learning_curves.py)"]
     lines = [
         f"From `{os.path.relpath(path)}`: training env steps/s = env steps / wall time of the run, overall and after "
         f"the first {warmup} env steps. Mean ± std over seeds; runs cut short count with the steps they reached.",
