@@ -347,6 +347,17 @@ def all_rows(folder: str) -> list[dict[str, str]]:
     return rows
 
 
+def migrate_legacy(folder: str, algo: str, env_id: str, seed: int) -> None:
+    """Copy one run's rows from the single ``learning_curves.csv`` of earlier versions into its own file (once)."""
+    path = run_csv(folder, algo, env_id, seed)
+    if os.path.exists(path):
+        return
+    key = (algo, env_id, str(seed))
+    rows = [r for r in read_rows(os.path.join(folder, "learning_curves.csv")) if (r["algo"], r["env"], r["seed"]) == key]
+    if rows:
+        write_rows(path, rows)
+
+
 def write_rows(path: str, rows: list[dict[str, str]]) -> None:
     with open(path + ".tmp", "w", newline="") as file:
         writer = csv.DictWriter(file, COLUMNS)
@@ -402,8 +413,8 @@ def train_run(algo: str, seed: int, args: Args, path: str) -> None:
         )
         if remaining > 0:
             model.learn(remaining, callback=logger, reset_num_timesteps=reset)
-        if model.num_timesteps > logger.next_row - args.log_every:
-            logger.write()  # the last partial interval
+            if model.num_timesteps > logger.next_row - args.log_every:
+                logger.write()  # the last partial interval
         save_checkpoint(folder, model, logger.state(), args.checkpoint_replay_buffer)  # the trained model
     model.get_env().close()
     print(f"{algo} seed {seed}: {model.num_timesteps} steps, {time.time() - logger.start:.0f} s in all", flush=True)
@@ -526,6 +537,7 @@ def main(argv: list[str] | None = None) -> None:
         for seed in args.seeds:
             for algo in args.algos:
                 path = run_csv(args.out, algo, args.env_id, seed)
+                migrate_legacy(args.out, algo, args.env_id, seed)
                 if last_step(read_rows(path), algo, args.env_id, seed) >= args.total_env_steps:
                     print(f"{algo} seed {seed}: done, skipped")
                     continue
