@@ -19,6 +19,7 @@ keep it to the standard library and setuptools.
 
 from __future__ import annotations
 
+import ast
 import os
 from pathlib import Path
 
@@ -32,17 +33,27 @@ _HYPERPARAMS_SOURCE = _PACKAGE_DIR.parent / "zoo_hyperparams"
 _HYPERPARAMS_TARGET = ("sb3_latent_safe", "zoo", "hyperparams")
 
 
+def finder_code() -> str:
+    """``zoo/_finder.py`` without its docstrings and comments: it is compiled at every start-up, so less is faster."""
+    tree = ast.parse(_FINDER_SOURCE.read_text(encoding="utf-8"), str(_FINDER_SOURCE))  # a syntax error fails the build
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef)) and body:
+            first = body[0]
+            if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant) and isinstance(first.value.value, str):
+                node.body = body[1:] or [ast.Pass()]
+    return ast.unparse(tree)
+
+
 def pth_line() -> str:
     """
-    The one line of the ``.pth`` file: run ``zoo/_finder.py``'s source in a fresh namespace.
+    The one line of the ``.pth`` file: run :func:`finder_code` in a fresh namespace.
 
-    ``site`` executes a ``.pth`` line that starts with ``import``; ``sys`` is already loaded at start-up, so the line
-    adds nothing to ``sys.modules``. The source is embedded (not imported) because importing any module of
+    ``site`` executes a ``.pth`` line that starts with ``import``; ``sys`` and ``os`` are loaded at start-up anyway, so
+    the line adds nothing to ``sys.modules``. The code is embedded (not imported) because importing any module of
     ``sb3_latent_safe`` would import the package, torch included.
     """
-    source = _FINDER_SOURCE.read_text(encoding="utf-8")
-    compile(source, str(_FINDER_SOURCE), "exec")  # a syntax error fails the build, not every start-up
-    return f"import sys; exec({source!r}, {{'__name__': 'sb3_latent_safe_zoo_hook'}})\n"
+    return f"import sys; exec({finder_code()!r}, {{'__name__': 'sb3_latent_safe_zoo_hook'}})\n"
 
 
 class BuildPy(_build_py):

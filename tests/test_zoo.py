@@ -22,7 +22,7 @@ from stable_baselines3 import PPO, SAC
 import sb3_latent_safe  # noqa: F401  (registers the ids)
 from sb3_latent_safe.algorithms import ALGORITHMS, RECURRENT_ALGORITHMS
 from sb3_latent_safe.envs.registration import ENV_IDS
-from sb3_latent_safe.zoo import _finder, register
+from sb3_latent_safe.zoo import _finder, _hook, register
 from sb3_latent_safe.zoo.samplers import SAFETY_PARAMETERS, _accepted, convert_params, make_converter, make_sampler
 
 #: the module (the package attribute of the same name is the function)
@@ -129,7 +129,7 @@ def test_finder_wraps_only_rl_zoo3_and_hands_the_real_loader_back():
     finder = _finder.ZooHookFinder()
     assert finder.find_spec("json") is None and finder.find_spec("rl_zoo3.train") is None
     spec = finder.find_spec("rl_zoo3")
-    assert isinstance(spec.loader, _finder._RegisterAfterExec)
+    assert isinstance(spec.loader, _hook.RegisterAfterExec) and spec.origin == rl_zoo3.__spec__.origin
     # the module the zoo sees has its real loader back (checked on the imported package)
     assert type(rl_zoo3.__loader__).__name__ == "SourceFileLoader"
     assert rl_zoo3.__spec__.loader is rl_zoo3.__loader__
