@@ -18,7 +18,8 @@ Output, in ``--out``:
 
 With ``--evaluate`` it first evaluates the trained models of ``learning_curves.py`` itself: for every algorithm of
 ``--algos`` whose checkpoints ``<checkpoint-dir>/<algo>_<train-env>_seed<k>/`` reached ``--total-env-steps``, the final
-``model.zip`` of every seed on the training and the test scenarios (``--episodes`` per scenario and evaluation seed),
+``model.zip`` of every seed, and the reference drivers (``--reference-drivers``: zero action, scripted route follower),
+on the training and the test scenarios (``--episodes`` per scenario and evaluation seed),
 into ``--eval-dir`` (default ``results/eval/``) as ``<algo>_train.csv`` and ``<algo>_test.csv``, resuming those
 files episode by episode.
 
@@ -42,12 +43,12 @@ import numpy as np
 import sb3_latent_safe  # noqa: F401
 from sb3_latent_safe.algorithms import ALGORITHMS
 from sb3_latent_safe.envs import TEST_MIX, TRAIN_MIX
-from sb3_latent_safe.evaluate import evaluate_models
+from sb3_latent_safe.evaluate import REFERENCE_DRIVERS, evaluate_models
 from sb3_latent_safe.evaluation.metrics import TABLE1_COLUMNS, format_table, summarise_seeds
 from sb3_latent_safe.evaluation.results import EpisodeRow, group_runs, read_episodes
 
 #: row order of the paper's tables; other labels follow in the order first seen
-PAPER_ORDER = ("LatentSWPPO", "SWPPO", "LatentPPO", "RoachPPO", "PPOLagrangian", "PPO", "SAC")
+PAPER_ORDER = ("LatentSWPPO", "SWPPO", "LatentPPO", "RoachPPO", "PPOLagrangian", "PPO", "SAC", "ZeroDriver", "ScriptedDriver")
 
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -76,10 +77,18 @@ class Args:
     """episodes per scenario and evaluation seed"""
     eval_seeds: list[int] = field(default_factory=lambda: [0])
     """evaluation seeds"""
+    reference_drivers: list[str] = field(default_factory=lambda: ["zero", "scripted"])
+    """reference drivers evaluated with --evaluate beside the models (rows ZeroDriver, ScriptedDriver); 'none' for none"""
 
 
 def evaluate_trained(args: Args) -> None:
-    """Evaluate the final models of every finished learning-curve run on the train and test scenarios."""
+    """Evaluate the final models of every finished learning-curve run, and the reference drivers, on the train and
+    test scenarios."""
+    for driver in [d for d in args.reference_drivers if d != "none"]:
+        for split, scenarios in (("train", TRAIN_MIX), ("test", TEST_MIX)):
+            csv_path = os.path.join(args.eval_dir, f"{driver}_{split}.csv")
+            print(f"reference driver {driver} on the {split} scenarios -> {csv_path}", flush=True)
+            evaluate_models(driver, [], list(scenarios), args.episodes, args.eval_seeds, csv_path, resume=True)
     for algo in args.algos:
         folders = sorted(glob.glob(os.path.join(args.checkpoint_dir, f"{algo}_{args.train_env}_seed*")))
         models = []
@@ -183,6 +192,9 @@ def main(argv: list[str] | None = None) -> None:
     unknown = set(args.algos) - set(ALGORITHMS)
     if unknown:
         parser.error(f"--algos: unknown {sorted(unknown)}; choose among {list(ALGORITHMS)}")
+    unknown = set(args.reference_drivers) - {*REFERENCE_DRIVERS, "none"}
+    if unknown:
+        parser.error(f"--reference-drivers: unknown {sorted(unknown)}; choose among {[*REFERENCE_DRIVERS, 'none']}")
     if args.evaluate:
         evaluate_trained(args)
     paths = sorted({path for pattern in args.csv for path in glob.glob(pattern)})

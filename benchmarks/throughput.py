@@ -14,7 +14,8 @@ It gathers what the other benchmarks measured, naming the source of every number
 Usage::
 
     python benchmarks/throughput.py                                   # the report from existing results
-    python benchmarks/throughput.py --measure --algos ppo sac --measure-steps 512
+    python benchmarks/throughput.py --measure --algos ppo sac --warmup 1000 --measure-steps 256 \\
+        --curve-args "--algo-kwargs '{\\"sac\\": {\\"train_freq\\": 4, \\"batch_size\\": 64}}'"
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import argparse
 import os
 import platform
 import re
+import shlex
 import sys
 import time
 from dataclasses import dataclass, field
@@ -58,6 +60,8 @@ class Args:
     """env of --measure"""
     measure_steps: int = 500
     """env steps timed per algorithm after the warm-up"""
+    curve_args: str = ""
+    """extra learning_curves.py arguments for --measure, e.g. '--algo-kwargs {"sac": {"train_freq": 4}}'"""
     output: str = os.path.join(RESULTS, "throughput.md")
     """the report"""
 
@@ -146,10 +150,12 @@ def curves_section(path: str, warmup: int) -> list[str]:
 
 def measure(args: Args) -> list[str]:
     """Time every algorithm afresh with the learning-curve configuration."""
-    curve_args = learning_curves.parse_args(["--env-id", args.env_id])
+    curve_args = learning_curves.parse_args(["--env-id", args.env_id, *shlex.split(args.curve_args)])
     lines = [
         f"Measured now on {args.env_id}: {args.measure_steps} env steps after {args.warmup} warm-up steps, "
-        f"{curve_args.n_envs} env, torch threads {curve_args.threads}; load average before each: see column.",
+        f"{curve_args.n_envs} env, torch threads {curve_args.threads}, learning-curve hyperparameters"
+        + (f" with `{args.curve_args}`" if args.curve_args else "")
+        + "; load average (1 min) before each in its column.",
         "",
         "| algo | load avg | env steps/s after warm-up | wall s (warm-up + timed) |",
         "|---|---|---|---|",
@@ -184,7 +190,7 @@ def main(argv: list[str] | None = None) -> None:
     unknown = set(args.algos) - set(ALGORITHMS)
     if unknown:
         parser.error(f"--algos: unknown {sorted(unknown)}; choose among {list(ALGORITHMS)}")
-    command = "python benchmarks/throughput.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    command = "python benchmarks/throughput.py " + shlex.join(sys.argv[1:] if argv is None else argv)
     lines = [
         "# Throughput",
         "",

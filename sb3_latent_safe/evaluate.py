@@ -9,6 +9,9 @@ carry their latent state through ``predict(obs, state, episode_start)``; the mod
 over ``make_cost_vec_env`` as in ``sb3_latent_safe.train``, with the number of stacked frames read from the
 model's observation space (``--n-stack`` to force it).
 
+``--algo zero`` / ``--algo scripted`` (no ``--model``) evaluate the reference drivers the same way: the zero
+action, and the privileged route follower of ``sb3_latent_safe.envs.scripted``, the yardsticks for the tables.
+
 ``--scenarios`` is ``train`` (the training scenarios), ``test`` (the held-out ones) or a list of env ids. Every
 scenario runs ``--episodes`` episodes per evaluation seed; episode ``k`` under evaluation seed ``s`` resets the env
 with seed ``1_000_000 + 10_000 * s + k``, so every model sees the same episodes. A *run* is one (model, evaluation
@@ -25,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import sys
 import zipfile
 from collections.abc import Sequence
@@ -43,10 +47,12 @@ import sb3_latent_safe  # noqa: F401  (registers the ids)
 from sb3_latent_safe.algorithms import ALGORITHMS, RECURRENT_ALGORITHMS, get_algorithm
 from sb3_latent_safe.common.monitor import make_cost_vec_env
 from sb3_latent_safe.envs import ENV_IDS, TEST_MIX, TRAIN_MIX
+from sb3_latent_safe.envs.scripted import ScriptedDriver, ZeroDriver
 from sb3_latent_safe.evaluation.metrics import TABLE1_COLUMNS, EpisodeRecord, format_table, summarise_seeds
 from sb3_latent_safe.evaluation.results import episode_row, group_runs, read_episodes, write_episodes
 
 __all__ = [
+    "REFERENCE_DRIVERS",
     "SCENARIO_SETS",
     "EvaluationError",
     "evaluate_models",
@@ -61,6 +67,9 @@ __all__ = [
 
 #: ``--scenarios`` shorthands
 SCENARIO_SETS = {"train": TRAIN_MIX, "test": TEST_MIX}
+#: ``--algo`` names of the reference drivers (no model): ``zero`` keeps speed and wheels straight, ``scripted`` is the
+#: privileged route follower of ``sb3_latent_safe.envs.scripted`` (it reads the simulator state)
+REFERENCE_DRIVERS = {"zero": (ZeroDriver, "ZeroDriver"), "scripted": (ScriptedDriver, "ScriptedDriver")}
 EVAL_SEED_BASE = 1_000_000
 EVAL_SEED_STRIDE = 10_000
 
@@ -230,6 +239,26 @@ def run_episode(model: BaseAlgorithm, env: VecEnv, seed: int, deterministic: boo
             return EpisodeRecord.from_infos(infos, rewards=rewards)
 
 
+def run_driver_episode(env: gym.Env, driver: Any, seed: int) -> EpisodeRecord:
+    """
+    One episode of a reference driver on a plain gymnasium env (reset with ``seed``).
+
+    :param env: the env the driver was built on
+    :param driver: a callable ``obs -> action``
+    :param seed: the reset seed
+    :return: the episode's record
+    """
+    obs, _ = env.reset(seed=seed)
+    infos: list[dict[str, Any]] = []
+    rewards: list[float] = []
+    terminated = truncated = False
+    while not (terminated or truncated):
+        obs, reward, terminated, truncated, info = env.step(driver(obs))
+        infos.append(info)
+        rewards.append(float(reward))
+    return EpisodeRecord.from_infos(infos, rewards=rewards)
+
+
 def evaluate_models(
     algo: str,
     model_paths: Sequence[str],
@@ -248,7 +277,7 @@ def evaluate_models(
     """
     Evaluate every model on every scenario and evaluation seed, appending one CSV row per episode as it ends.
 
-    :param algo: key of ``ALGORITHMS``
+    :param algo: key of ``ALGORITHMS``, or of :data:`REFERENCE_DRIVERS` (then ``model_paths`` must be empty)
     :param model_paths: one saved model per training seed
     :param scenarios: env ids
     :param episodes: episodes per (model, evaluation seed, scenario)
@@ -265,14 +294,24 @@ def evaluate_models(
     """
     if episodes < 1:
         raise EvaluationError(f"--episodes must be >= 1, got {episodes}")
-    if not model_paths:
+    driver_cls = None
+    if algo in REFERENCE_DRIVERS:
+        if model_paths:
+            raise EvaluationError(f"--algo {algo} is a reference driver: it takes no --model")
+        driver_cls, default_label = REFERENCE_DRIVERS[algo]
+        model_paths = [""]
+    elif not model_paths:
         raise EvaluationError("--model: give at least one saved model")
     if not eval_seeds:
         raise EvaluationError("--seeds: give at least one evaluation seed")
     for seed in eval_seeds:
         reset_seed(seed, episodes - 1)  # validates the range
-    models = [load_model(algo, path, device) for path in model_paths]  # fail early, before any episode
-    label = label or type(models[0]).__name__
+    if driver_cls is None:
+        models: list[Any] = [load_model(algo, path, device) for path in model_paths]  # fail early, before any episode
+        default_label = type(models[0]).__name__
+    else:
+        models = [None]
+    label = label or default_label
 
     done: set[tuple[str, str, int, str, int]] = set()
     if resume and os.path.exists(csv_path):
@@ -284,7 +323,11 @@ def evaluate_models(
     bar = tqdm(total=total, desc=label, unit="ep", disable=not progress, file=sys.stderr)
     for index, (path, model) in enumerate(zip(model_paths, models, strict=True)):
         for env_id in scenarios:
-            env = make_eval_env(env_id, algo, model, n_stack=n_stack, env_kwargs=env_kwargs)
+            if driver_cls is None:
+                env = make_eval_env(env_id, algo, model, n_stack=n_stack, env_kwargs=env_kwargs)
+            else:
+                env = gym.make(env_id, **(env_kwargs or {}))
+                driver = driver_cls(env)
             try:
                 for eval_seed in eval_seeds:
                     for episode in range(episodes):
@@ -292,7 +335,10 @@ def evaluate_models(
                             bar.update(1)
                             continue
                         seed = reset_seed(eval_seed, episode)
-                        record = run_episode(model, env, seed, deterministic=deterministic)
+                        if driver_cls is None:
+                            record = run_episode(model, env, seed, deterministic=deterministic)
+                        else:
+                            record = run_driver_episode(env, driver, seed)
                         row = episode_row(
                             record,
                             algo=algo,
@@ -371,8 +417,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m sb3_latent_safe.evaluate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--algo", required=True, help=f"algorithm that saved the model(s): one of {', '.join(ALGORITHMS)}")
-    parser.add_argument("--model", required=True, nargs="+", help="saved model(s), one per training seed")
+    parser.add_argument(
+        "--algo",
+        required=True,
+        help=f"algorithm that saved the model(s): one of {', '.join(ALGORITHMS)}; or a reference driver, "
+        f"{', '.join(REFERENCE_DRIVERS)} (no --model)",
+    )
+    parser.add_argument("--model", nargs="+", default=None, help="saved model(s), one per training seed")
     parser.add_argument("--scenarios", nargs="+", default=["test"], help="'train', 'test' (default) or env ids")
     parser.add_argument("--episodes", type=int, default=20, help="episodes per scenario and evaluation seed (default 20)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="evaluation seeds (default 0 1 2)")
@@ -396,17 +447,20 @@ def main(argv: list[str] | None = None) -> None:
     parser = build_parser()
     args = parser.parse_args(argv)
     th.set_num_threads(args.threads)
-    try:
-        get_algorithm(args.algo)
-    except ValueError as error:
-        parser.exit(2, f"{parser.prog}: error: --algo: {error}\n")
+    if args.algo in REFERENCE_DRIVERS:
+        default_label = REFERENCE_DRIVERS[args.algo][1]
+    else:
+        try:
+            default_label = get_algorithm(args.algo).__name__
+        except ValueError as error:
+            parser.exit(2, f"{parser.prog}: error: --algo: {error} Reference drivers (no --model): zero, scripted.\n")
     try:
         scenarios = resolve_scenarios(args.scenarios)
-        label = args.label or get_algorithm(args.algo).__name__
+        label = args.label or default_label
         csv_path = os.path.join(args.out, f"{label}.csv")
         evaluate_models(
             args.algo,
-            args.model,
+            args.model or [],
             scenarios,
             args.episodes,
             args.seeds,
@@ -421,7 +475,7 @@ def main(argv: list[str] | None = None) -> None:
         )
     except EvaluationError as error:
         parser.exit(2, f"{parser.prog}: error: {error}\n")
-    command = "python -m sb3_latent_safe.evaluate " + " ".join(sys.argv[1:] if argv is None else argv)
+    command = "python -m sb3_latent_safe.evaluate " + shlex.join(sys.argv[1:] if argv is None else argv)
     report = markdown_report(csv_path, title=f"{label} on {', '.join(scenarios)}")
     report += f"\nCommand: `{command}`\n"
     with open(os.path.join(args.out, f"{label}.md"), "w") as file:

@@ -232,3 +232,29 @@ def test_errors(models, tmp_path, capsys):
 
 def test_record_columns_cover_every_infraction():
     assert set(INFRACTION_KEYS) <= set(EPISODE_COLUMNS)
+
+
+def test_reference_driver_rows(tmp_path):
+    import gymnasium as gym
+
+    from sb3_latent_safe.envs.scripted import ZeroDriver
+    from sb3_latent_safe.envs.scripted import run_episode as drive
+
+    main(["--algo", "zero", "--scenarios", ENV, "--episodes", "2", "--seeds", "1", "--out", str(tmp_path), "--no-progress"])
+    rows = read_csv(tmp_path / "ZeroDriver.csv")
+    assert [(row["algo"], row["label"], row["model"], row["run"]) for row in rows] == [("zero", "ZeroDriver", "", "0/1")] * 2
+    env = gym.make(ENV)
+    for row in rows:  # the same episode as the reference driver's own loop on the same reset seed
+        expected = drive(env, ZeroDriver(env), seed=int(row["reset_seed"]))
+        assert int(row["length"]) == expected["length"]
+        assert float(row["route_progress"]) == pytest.approx(expected["route_completion"] / 100)
+        assert float(row["cost"]) == expected["cost"]
+    env.close()
+    assert "| ZeroDriver | " in (tmp_path / "ZeroDriver.md").read_text()
+
+
+def test_reference_driver_takes_no_model(models, tmp_path, capsys):
+    err = cli_error(capsys, "--algo", "scripted", "--model", models["ppo0"], "--scenarios", ENV, "--out", str(tmp_path))
+    assert "reference driver" in err and "no --model" in err
+    err = cli_error(capsys, "--algo", "ppo", "--scenarios", ENV, "--out", str(tmp_path))
+    assert "--model" in err
