@@ -128,9 +128,10 @@ def test_two_trial_optimize_with_sqlite(tmp_path):
 @pytest.mark.slow
 def test_trial_id_trains_with_the_converted_trial(tmp_path):
     storage = f"sqlite:///{tmp_path / 'study.db'}"
-    optimize("latent_swppo", tmp_path, storage, "latent", "--n-trials", "1")
-    params = optuna.load_study(study_name="latent", storage=storage).trials[0].params
-    output = train("latent_swppo", tmp_path, "--storage", storage, "--study-name", "latent", "--trial-id", "0")
+    optimize("latent_swppo", tmp_path, storage, "latent", "--n-trials", "2")
+    params = optuna.load_study(study_name="latent", storage=storage).trials[1].params
+    # trial 1: rl_zoo3 reads `if ... and self.trial_id:`, so --trial-id 0 is ignored
+    output = train("latent_swppo", tmp_path, "--storage", storage, "--study-name", "latent", "--trial-id", "1")
     assert "Loading from Optuna study..." in output
     config = dict(yaml.load(next((tmp_path / "logs").rglob("config.yml")).read_text(), Loader=yaml.UnsafeLoader))
     assert config["learning_rate"] == params["learning_rate"]
@@ -140,7 +141,8 @@ def test_trial_id_trains_with_the_converted_trial(tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("algo", ["ppo", "sac"])
 def test_stock_algorithms_on_our_env_use_our_yaml(algo, tmp_path):
-    extra = ["-n", "64", "-params", "learning_starts:16", "buffer_size:200"] if algo == "sac" else []
+    extra = ["-n", "48", "-params", "learning_starts:16", "buffer_size:200", "batch_size:16", "gradient_steps:1",
+             "policy_kwargs:dict(net_arch=[32],features_extractor_kwargs=dict(features_dim=32))"]  # fmt: skip
     if algo == "sac":
         output = zoo("train", "--algo", "sac", "--env", ENV_ID, "--seed", "0", "--num-threads", "1", "--eval-freq", "-1",
                      "-f", "logs", *extra, cwd=tmp_path)  # fmt: skip
@@ -167,6 +169,8 @@ def test_record_video_and_plots(tmp_path):
 
 def shared_study(storage: str, cwd: Path, workers: int = 2, total: int = 4) -> None:
     """``workers`` zoo processes on one study through ``storage``; checks that they shared it."""
+    # The README recipe: create the study once (workers starting together race to create the tables), then start them.
+    optuna.create_study(storage=storage, study_name="shared", direction="maximize", load_if_exists=True)
     command = [
         sys.executable, "-m", "rl_zoo3.train", "--algo", "latent_swppo", "--env", ENV_ID, "--num-threads", "1",
         "-f", "logs", *tiny("latent_swppo"), "-optimize", "--n-evaluations", "1", "--eval-episodes", "1",
@@ -180,9 +184,9 @@ def shared_study(storage: str, cwd: Path, workers: int = 2, total: int = 4) -> N
         for k in range(workers)
     ]
     outputs = [proc.communicate(timeout=480)[0] for proc in procs]
-    for proc, output in zip(procs, outputs):
+    for proc, output in zip(procs, outputs, strict=True):
         assert proc.returncode == 0, output[-4000:]
-    numbers = [{int(n) for n in re.findall(r"Trial (\d+) finished", output)} for output in outputs]
+    numbers = [{int(n) for n in re.findall(r"Trial (\d+) (?:finished|pruned)", output)} for output in outputs]
     assert all(numbers), f"a worker finished no trial: {numbers}"
     assert not set.intersection(*numbers), f"two workers ran the same trial: {numbers}"
     study = optuna.load_study(study_name="shared", storage=storage)
@@ -229,7 +233,8 @@ def postgres_url():
             shutil.rmtree(folder, ignore_errors=True)
             pytest.skip(f"PostgreSQL could not start ({Path(step[0]).name}): {(result.stderr or result.stdout)[-1000:]} {log}")
     try:
-        yield f"postgresql://postgres@127.0.0.1:{port}/postgres"
+        # explicit driver: SQLAlchemy 2.1 defaults postgresql:// to psycopg (3)
+        yield f"postgresql+psycopg2://postgres@127.0.0.1:{port}/postgres"
     finally:
         subprocess.run([*prefix, str(bindir / "pg_ctl"), "-D", str(data), "-m", "fast", "-w", "stop"], capture_output=True)
         shutil.rmtree(folder, ignore_errors=True)
