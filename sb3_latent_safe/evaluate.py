@@ -193,7 +193,8 @@ def make_eval_env(
         env = VecFrameStack(env, n_stack=n_stack)
     space = env.observation_space
     channel_last = isinstance(space, spaces.Box) and is_image_space(space) and not is_image_space_channels_first(space)
-    if space != model_space and channel_last and space.shape[-1:] + space.shape[:2] == model_space.shape:
+    shape = space.shape or ()
+    if space != model_space and channel_last and shape[-1:] + shape[:2] == (model_space.shape or ()):
         env = VecTransposeImage(env)
     if env.observation_space != model_space:
         found = env.observation_space
@@ -230,7 +231,9 @@ def run_episode(model: BaseAlgorithm, env: VecEnv, seed: int, deterministic: boo
     infos: list[dict[str, Any]] = []
     rewards: list[float] = []
     while True:
-        action, state = model.predict(obs, state=state, episode_start=episode_start, deterministic=deterministic)
+        action, state = model.predict(
+            obs, state=state, episode_start=episode_start, deterministic=deterministic  # type: ignore[arg-type]
+        )
         obs, reward, dones, step_infos = env.step(action)
         infos.append(step_infos[0])
         rewards.append(float(reward[0]))
@@ -323,6 +326,7 @@ def evaluate_models(
     bar = tqdm(total=total, desc=label, unit="ep", disable=not progress, file=sys.stderr)
     for index, (path, model) in enumerate(zip(model_paths, models, strict=True)):
         for env_id in scenarios:
+            env: VecEnv | gym.Env
             if driver_cls is None:
                 env = make_eval_env(env_id, algo, model, n_stack=n_stack, env_kwargs=env_kwargs)
             else:
@@ -335,7 +339,7 @@ def evaluate_models(
                             bar.update(1)
                             continue
                         seed = reset_seed(eval_seed, episode)
-                        if driver_cls is None:
+                        if isinstance(env, VecEnv):
                             record = run_episode(model, env, seed, deterministic=deterministic)
                         else:
                             record = run_driver_episode(env, driver, seed)
