@@ -44,6 +44,8 @@ import csv
 import glob
 import json
 import os
+import shlex
+import sys
 import time
 import warnings
 from dataclasses import dataclass, field, fields
@@ -384,6 +386,8 @@ def truncate_run(path: str, algo: str, env_id: str, seed: int, keep_up_to: int) 
 def train_run(algo: str, seed: int, args: Args, path: str) -> None:
     """Train one (algo, seed) to the budget, resuming from its checkpoint when there is one."""
     folder = os.path.join(args.checkpoint_dir, run_name(algo, args.env_id, seed))
+    with open(path.removesuffix(".csv") + ".commands.txt", "a") as file:  # every session that trained this run
+        file.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')}  python benchmarks/learning_curves.py {shlex.join(sys.argv[1:])}\n")
     checkpoint_every = args.checkpoint_every and -(-args.checkpoint_every // args.log_every) * args.log_every
     loaded = load_checkpoint(folder, algo, args, seed)
     if loaded is None:
@@ -506,6 +510,7 @@ def summary(folder: str, env_id: str) -> str:
         array = np.array(values, dtype=float)
         return f"{np.nanmean(array):.{decimals}f} ± {np.nanstd(array):.{decimals}f}" if np.any(~np.isnan(array)) else "-"
 
+    commands = sorted(glob.glob(os.path.join(folder, "runs", f"*_{env_id}_seed*.commands.txt")))
     for algo, by_seed in data.items():
         last_steps = [c["env_steps"][-1] for c in by_seed.values()]
         walls = [c["wall_time_s"][-1] for c in by_seed.values()]
@@ -516,6 +521,12 @@ def summary(folder: str, env_id: str) -> str:
             f"{cell([c['cost_rate'][-1] for c in by_seed.values()], 4)} | "
             f"{cell([w / 3600 for w in walls])} | {cell([s / w for s, w in zip(last_steps, walls, strict=True)], 1)} |"
         )
+    lines += ["", "Commands (per run, every session that trained it):", ""]
+    for path in commands:
+        with open(path) as file:
+            lines += [f"- `{os.path.basename(path).removesuffix('.commands.txt')}`:"] + [
+                f"  `{line.strip()}`" for line in file if line.strip()
+            ]
     return "\n".join(lines) + "\n"
 
 

@@ -35,6 +35,8 @@ import argparse
 import glob
 import json
 import os
+import shlex
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -204,7 +206,8 @@ def main(argv: list[str] | None = None) -> None:
     train_eps = [row for row in episodes if row.scenario in TRAIN_MIX]
     test_eps = [row for row in episodes if row.scenario in TEST_MIX]
     os.makedirs(args.out, exist_ok=True)
-    sources = "Sources: " + ", ".join(os.path.relpath(p) for p in paths) + "."
+    command = "python benchmarks/tables.py " + shlex.join(sys.argv[1:] if argv is None else argv)
+    sources = f"Command: `{command.strip()}`. Sources: " + ", ".join(os.path.relpath(p) for p in paths) + "."
     written = []
 
     test_summary: dict[str, dict[str, list[float]]] = {}
