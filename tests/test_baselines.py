@@ -534,7 +534,9 @@ LEARN = dict(
 LEARN_ALGO_KWARGS = {
     PPO: dict(),  # stock SB3 PPO with the same settings, for reference
     PPOLagrangian: dict(cost_limit=20.0),
-    RoachPPO: dict(),
+    # LaneKeep's early episodes end off-route after about 20 steps: Roach's 10 s window (50 steps) would pull the
+    # steering of every step towards uniform and stall learning (measured in docs/roach_ppo.md); 2 s here
+    RoachPPO: dict(exploration_window=10),
     SWPPO: dict(),
 }
 LEARN_STEPS = 10_000
