@@ -196,6 +196,9 @@ def test_algorithm_table_and_exports():
     assert ALGORITHMS["swppo"] is SWPPO
     for algo in ALGOS:
         assert set(algo.policy_aliases) == {"MlpPolicy", "CnnPolicy"}
+        # PPO's signature first, positionally too
+        model = algo("MlpPolicy", ToyCostEnv(), 1e-3, 40, 20, device="cpu")
+        assert (model.learning_rate, model.n_steps, model.batch_size) == (1e-3, 40, 20)
 
 
 # ----- cost rollout buffer ----------------------------------------------------------------------------------------
