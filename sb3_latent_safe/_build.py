@@ -20,7 +20,9 @@ keep it to the standard library and setuptools.
 from __future__ import annotations
 
 import ast
+import marshal
 import os
+import sys
 from pathlib import Path
 
 from setuptools.command.build_py import build_py as _build_py
@@ -49,11 +51,19 @@ def pth_line() -> str:
     """
     The one line of the ``.pth`` file: run :func:`finder_code` in a fresh namespace.
 
-    ``site`` executes a ``.pth`` line that starts with ``import``; ``sys`` and ``os`` are loaded at start-up anyway, so
-    the line adds nothing to ``sys.modules``. The code is embedded (not imported) because importing any module of
-    ``sb3_latent_safe`` would import the package, torch included.
+    ``site`` executes a ``.pth`` line that starts with ``import``; ``sys`` and ``marshal`` are loaded at start-up
+    anyway, so the line adds nothing to ``sys.modules``. The code is embedded (not imported) because importing any
+    module of ``sb3_latent_safe`` would import the package, torch included. It is embedded twice: compiled by the
+    building interpreter (``marshal``, no compiling at start-up: about half the cost, measured), and as source for an
+    interpreter with another bytecode (a pure wheel can be installed into another Python version).
     """
-    return f"import sys; exec({finder_code()!r}, {{'__name__': 'sb3_latent_safe_zoo_hook'}})\n"
+    code = finder_code()
+    compiled = marshal.dumps(compile(code, PTH_NAME, "exec"))
+    tag = sys.implementation.cache_tag
+    return (
+        f"import sys, marshal; exec(marshal.loads({compiled!r}) if sys.implementation.cache_tag == {tag!r} else {code!r}, "
+        "{'__name__': 'sb3_latent_safe_zoo_hook'})\n"
+    )
 
 
 class BuildPy(_build_py):

@@ -240,7 +240,7 @@ def test_converter_refuses_a_study_that_tuned_safety():
 # ----- start-up ------------------------------------------------------------------------------------------------------
 
 STARTUP = (
-    "import sys; m = sorted(sys.modules); p = [type(f).__name__ for f in sys.meta_path]; "
+    "import sys; m = sorted(sys.modules); p = [getattr(f, '__name__', type(f).__name__) for f in sys.meta_path]; "
     "import json; print(json.dumps([m, p]))"
 )
 
@@ -253,3 +253,20 @@ def test_startup_imports_nothing_and_adds_one_finder():
     assert modules_on == modules_off
     assert not any(name == "torch" or name.startswith(("torch.", "sb3_latent_safe", "rl_zoo3")) for name in modules_on)
     assert path_on == ["ZooHookFinder", *path_off]
+
+
+@pytest.mark.parametrize("bytecode", ["marshal", "source"])
+def test_pth_line_installs_the_finder_from_bytecode_or_from_source(bytecode):
+    from sb3_latent_safe._build import pth_line
+
+    line = pth_line()
+    assert line.count("\n") == 1 and line.startswith("import ")  # site runs one-line `import ...` entries only
+    if bytecode == "source":  # as an interpreter with another bytecode version sees it
+        line = line.replace(repr(sys.implementation.cache_tag), repr("cpython-0"))
+    code = f"exec({line!r}); import sys; print(type(sys.meta_path[0]).__name__, len(sys.meta_path))"
+    result = subprocess.run([sys.executable, "-S", "-c", code], capture_output=True, text=True, timeout=60)  # no site: no hook
+    assert result.returncode == 0, result.stderr
+    name, count = result.stdout.split()
+    plain = [sys.executable, "-S", "-c", "import sys; print(len(sys.meta_path))"]
+    baseline = subprocess.run(plain, capture_output=True, text=True, timeout=60)
+    assert name == "ZooHookFinder" and int(count) == int(baseline.stdout) + 1

@@ -89,7 +89,7 @@ def source(tmp_path) -> Path:
 def check_installed(venv: Venv, baseline: tuple[list[str], list[str]], yaml_folder: Path) -> None:
     hook = venv.purelib / PTH_NAME
     assert hook.is_file(), f"{PTH_NAME} is not in the venv's site-packages"
-    assert hook.read_text().count("\n") == 1 and hook.read_text().startswith("import sys; exec(")
+    assert hook.read_text().count("\n") == 1 and hook.read_text().startswith("import sys, marshal; exec(")
     assert f"{PTH_NAME}," in venv.record(), "the .pth is not in RECORD: pip uninstall would leave it behind"
     modules, finders = venv.startup()
     assert modules == baseline[0], f"start-up imports changed: {sorted(set(modules) ^ set(baseline[0]))}"

@@ -1,10 +1,11 @@
 # LatentSWPPO in the RL Zoo:  python -m rl_zoo3.train --algo latent_swppo --env SafeBEV-Highway-v0 -P
 #
 # Keyed by env id; `default:` serves every other id. Found without --conf-file (sb3_latent_safe.zoo).
-# Tuning status: NOT tuned. The networks and batch sizes are the CPU-sized configuration of
-# benchmarks/learning_curves.py (latent_kwargs); the update schedule (n_steps, collect_interval) and n_timesteps
-# are a short CPU budget chosen so the main job ends in a few minutes on 2 cores: a smoke run, not a result.
-# For real runs raise n_timesteps (-n 200000) and lower n_steps to 100 with collect_interval 20, as in the benchmark.
+# Tuning status: NOT tuned. The networks are the CPU-sized configuration of benchmarks/learning_curves.py
+# (latent_kwargs); the update schedule (n_steps 500, collect_interval 3, sequence_batch_size 8, seed_steps 500)
+# and n_timesteps 2000 are a short CPU budget so that the README's main job ends in a few minutes on 2 cores:
+# a smoke run, not a result. For real runs raise n_timesteps (-n 200000) and use the benchmark's schedule:
+# -params n_steps:100 collect_interval:20 sequence_batch_size:16 seed_steps:1000
 # Safety parameters (barrier_coef, eta, alpha, unsafe_threshold) are the paper's defaults; --optimize never samples
 # them (sb3_latent_safe/zoo/samplers.py).
 #
@@ -13,15 +14,15 @@
 
 default: &latent_cpu
   policy: BEVPolicy
-  n_timesteps: 3000
+  n_timesteps: 2000
   n_envs: 1
   env_wrapper: sb3_latent_safe.common.monitor.CostMonitor
   callback: sb3_latent_safe.zoo.callbacks.ZooEpisodeCostCallback
   n_steps: 500
-  collect_interval: 5
-  seed_steps: 1000
+  collect_interval: 3
+  seed_steps: 500
   seed_episodes: 0
-  sequence_batch_size: 16
+  sequence_batch_size: 8
   chunk_length: 16
   imagination_horizon: 15
   batch_size: 960
@@ -54,4 +55,4 @@ SafeBEV-TrainMix-v0: *latent_cpu
 # No traffic: a shorter seed phase is enough.
 SafeBEV-LaneKeep-v0:
   <<: *latent_cpu
-  seed_steps: 500
+  seed_steps: 250
