@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import shutil
 import statistics
 import subprocess
@@ -131,12 +132,15 @@ def test_editable_install_hook_and_uninstall(tmp_path, source):
 
 
 def median_startup_ms(pythons: list[str], runs: int) -> list[float]:
-    """Median wall time of ``python -c pass`` for each interpreter, runs interleaved so that load hits all alike."""
+    """Median wall time of ``python -c pass`` for each interpreter; runs interleaved in a shuffled order per round."""
     times: list[list[float]] = [[] for _ in pythons]
+    order = list(range(len(pythons)))
+    rng = random.Random(0)
     for _ in range(runs):
-        for i, python in enumerate(pythons):
+        rng.shuffle(order)
+        for i in order:
             start = time.perf_counter()
-            subprocess.run([python, "-c", "pass"], check=True)
+            subprocess.run([pythons[i], "-c", "pass"], check=True)
             times[i].append(1000 * (time.perf_counter() - start))
     return [statistics.median(t) for t in times]
 
@@ -145,7 +149,7 @@ def test_startup_time_with_hook_within_2ms(tmp_path, source):
     plain, hooked = Venv(tmp_path / "plain"), Venv(tmp_path / "hooked")
     hooked.install(source, editable=False)
     assert (hooked.purelib / PTH_NAME).is_file()
-    # On a loaded 2-core machine one series of 30 can be off by more than the hook costs (about 0.5 ms measured):
+    # On a loaded 2-core machine one series of 30 can be off by more than the hook costs (about 1 ms measured):
     # up to three series, each of 30 interleaved runs, and the hook passes if one of them shows the limit held.
     differences = []
     for _ in range(3):
