@@ -252,7 +252,7 @@ def test_startup_imports_nothing_and_adds_one_finder():
     (modules_on, path_on), (modules_off, path_off) = json.loads(with_hook.stdout), json.loads(without.stdout)
     assert modules_on == modules_off
     assert not any(name == "torch" or name.startswith(("torch.", "sb3_latent_safe", "rl_zoo3")) for name in modules_on)
-    assert path_on == ["ZooHookFinder", *path_off]
+    assert path_on == ["ZooHookFinder", *path_off], "no zoo hook at start-up: is the package installed (pip install -e .)?"
 
 
 @pytest.mark.parametrize("bytecode", ["marshal", "source"])
