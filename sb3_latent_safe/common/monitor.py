@@ -38,6 +38,8 @@ from gymnasium.core import ActType, ObsType
 from stable_baselines3.common.monitor import Monitor, ResultsWriter
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
+from sb3_latent_safe.common.validation import check_observation
+
 __all__ = ["MISSING_COST_MODES", "CostMonitor", "env_name", "make_cost_vec_env", "step_cost"]
 
 MISSING_COST_MODES = ("error", "zero")
@@ -99,6 +101,11 @@ class CostMonitor(Monitor):
     :param override_existing: appends to file if ``filename`` exists, otherwise override existing files (default)
     :param missing_cost: ``"error"`` (default) raises a ``KeyError`` on a step whose info has no
         ``"cost"``; ``"zero"`` counts it as 0.0 (for envs without costs)
+    :param check_observations: refuse an observation from ``reset()``/``step()`` that does not fit the observation
+        space (dtype, shape, NaN/inf) with an error naming the env and the step, before a ``VecEnv`` silently casts
+        it into its buffer (:func:`~sb3_latent_safe.common.validation.check_observation`)
+
+    A NaN or infinite reward or ``info["cost"]`` raises a ``ValueError`` naming the env and the step.
     """
 
     def __init__(
@@ -110,6 +117,7 @@ class CostMonitor(Monitor):
         info_keywords: tuple[str, ...] = (),
         override_existing: bool = True,
         missing_cost: str = "error",
+        check_observations: bool = True,
     ):
         _check_missing_cost(missing_cost)
         if "c" in info_keywords or "c" in reset_keywords:
@@ -131,6 +139,7 @@ class CostMonitor(Monitor):
                 override_existing=override_existing,
             )
         self.missing_cost = missing_cost
+        self.check_observations = check_observations
         self.episode_cost = 0.0
         self.episode_costs: list[float] = []
         self.total_cost = 0.0
@@ -144,6 +153,9 @@ class CostMonitor(Monitor):
         """
         result = super().reset(**kwargs)
         self.episode_cost = 0.0
+        if self.check_observations:
+            where = f"CostMonitor({env_name(self.env)}): observation of reset() (step {self.total_steps} since creation)"
+            check_observation(result[0], self.observation_space, where, batched=False)
         return result
 
     def step(self, action: ActType) -> tuple[ObsType, SupportsFloat, bool, bool, dict[str, Any]]:
@@ -161,12 +173,15 @@ class CostMonitor(Monitor):
         finally:
             self.results_writer = writer
         # super().step() already counted this step in total_steps (1-based count).
-        cost = step_cost(
-            info,
-            self.missing_cost,
+        where = (
             f"CostMonitor({env_name(self.env)}), step {len(self.rewards) - 1} of the episode "
-            f"(step {self.total_steps - 1} since the monitor was created)",
+            f"(step {self.total_steps - 1} since the monitor was created)"
         )
+        if not math.isfinite(float(reward)):
+            raise ValueError(f"{where}: reward is {float(reward)}, expected a finite float")
+        cost = step_cost(info, self.missing_cost, where)
+        if self.check_observations:
+            check_observation(observation, self.observation_space, f"{where}: observation", batched=False)
         self.episode_cost += cost
         self.total_cost += cost
         if terminated or truncated:

@@ -45,7 +45,9 @@ from sb3_latent_safe.common.buffers import SequenceReplayBuffer
 from sb3_latent_safe.common.callbacks import EpisodeCostCallback
 from sb3_latent_safe.common.imagination_buffer import ImaginationBuffer, ImaginationBufferSamples
 from sb3_latent_safe.common.monitor import CostMonitor, step_cost
+from sb3_latent_safe.common.persistence import PersistenceMixin, atomic_write
 from sb3_latent_safe.common.type_aliases import SequenceBatch
+from sb3_latent_safe.common.validation import InputCheckMixin
 from sb3_latent_safe.common.world_model import RSSMState, WorldModelConfig
 from sb3_latent_safe.latent_swppo.policies import BEVPolicy
 
@@ -75,7 +77,7 @@ def _check(condition: bool, message: str) -> None:
         raise ValueError(message)
 
 
-class LatentSWPPO(PPO):
+class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
     """
     State-wise safe PPO with latent dynamics (Wang & Wang, Sensors 2024, Algorithm 1; see the module docstring).
 
@@ -387,7 +389,16 @@ class LatentSWPPO(PPO):
             # The env was reset (or the filter state is gone, after load): new episodes start in every env.
             assert self.env is not None
             self._last_episode_starts = np.ones(self.env.num_envs, dtype=bool)
-            self.replay_buffer.add_reset(np.asarray(self._last_obs))
+            obs = np.asarray(self._last_obs)
+            # After load + load_replay_buffer at the end of an episode, the buffer's newest row may already be this
+            # very first frame (SB3 auto-reset before the save): a second copy would make a one-step episode.
+            buffer = self.replay_buffer
+            newest = (buffer.pos - 1) % buffer.buffer_size
+            envs = np.arange(buffer.n_envs)
+            present = (buffer.steps_per_env > 0) & buffer.is_first[newest, envs]
+            present &= (buffer.observations[newest, envs] == obs).reshape(buffer.n_envs, -1).all(axis=1)
+            if not present.all():
+                buffer.add_reset(obs[~present], envs[~present])
             self._latent, self._prev_actions = self.policy.initial_state(self.env.num_envs)
         return result
 
@@ -452,6 +463,12 @@ class LatentSWPPO(PPO):
             if not callback.on_step():
                 return False
             self._update_info_buffer(infos, dones)
+            if not np.isfinite(rewards).all():
+                bad = int(np.flatnonzero(~np.isfinite(rewards))[0])
+                raise ValueError(
+                    f"{type(self).__name__}: env {bad} returned reward {rewards[bad]} at timestep {self.num_timesteps}; "
+                    "expected a finite float"
+                )
             costs = np.array(
                 [
                     step_cost(info, "error", f"{type(self).__name__}: env {i} at timestep {self.num_timesteps}")
@@ -459,6 +476,12 @@ class LatentSWPPO(PPO):
                 ],
                 dtype=np.float32,
             )
+            if ((costs < 0.0) | (costs > 1.0)).any():
+                bad = int(np.flatnonzero((costs < 0.0) | (costs > 1.0))[0])
+                raise ValueError(
+                    f"{type(self).__name__}: env {bad} returned info['cost'] = {costs[bad]} at timestep "
+                    f"{self.num_timesteps}; the cost head is a Bernoulli, so costs must be in [0, 1] (the info contract)"
+                )
             self.replay_buffer.add_vec_step(new_obs, clipped_actions, rewards, costs, dones, infos)
             self._finished_episodes += int(np.sum(dones))
             self._prev_actions = th.as_tensor(clipped_actions, device=self.device)
@@ -759,12 +782,16 @@ class LatentSWPPO(PPO):
 
     def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
         """
-        Save the replay buffer (an uncompressed ``.npz``, written at ``path`` as given), as SB3's off-policy
+        Save the replay buffer (an uncompressed ``.npz``, written at ``path`` as given, atomically), as SB3's off-policy
         algorithms do: ``save()`` leaves it out of the model zip.
 
         :param path: file path or binary file object
         """
-        self.replay_buffer.save(path)  # type: ignore[arg-type]
+        if isinstance(path, (str, pathlib.Path)):
+            with atomic_write(path) as file:  # a failed save leaves the previous file whole
+                self.replay_buffer.save(file)
+        else:
+            self.replay_buffer.save(path)  # type: ignore[arg-type]
 
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
         """

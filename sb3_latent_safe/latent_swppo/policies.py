@@ -26,6 +26,7 @@ from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
 from sb3_latent_safe.common.barrier import BarrierNetwork
+from sb3_latent_safe.common.validation import check_observation
 from sb3_latent_safe.common.world_model import LatentWorldModel, RSSMState
 
 __all__ = ["BEVPolicy", "LatentFeatures"]
@@ -178,6 +179,27 @@ class BEVPolicy(ActorCriticPolicy):
         post, _ = self.world_model.rssm.obs_step(state, prev_action, embed, episode_start.bool(), sample=sample)
         return post
 
+    def _check_state(self, state: Any, n: int) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """The ``(belief, stoch, previous action)`` of the last :meth:`predict` call as tensors, checked for ``n`` envs."""
+        if not isinstance(state, (tuple, list)) or len(state) != 3:
+            length = len(state) if isinstance(state, (tuple, list)) else type(state).__name__
+            raise ValueError(f"state must be the (belief, stoch, previous action) of the last predict() call, got {length}")
+        sizes = (self.world_model.config.belief_size, self.world_model.config.state_size, self.world_model.rssm.action_dim)
+        tensors = []
+        for name, value, size in zip(("belief", "stoch", "previous action"), state, sizes, strict=True):
+            array = np.asarray(value)
+            if not np.issubdtype(array.dtype, np.floating):
+                raise TypeError(f"state[{name}] must be a float array, got dtype {array.dtype}")
+            if array.shape != (n, size):
+                raise ValueError(
+                    f"state[{name}] has shape {array.shape}, expected ({n}, {size}): the state holds "
+                    f"{array.shape[0] if array.ndim else 0} envs and the observation {n}"
+                )
+            if not np.isfinite(array).all():
+                raise ValueError(f"state[{name}] holds non-finite values")
+            tensors.append(th.as_tensor(array, dtype=th.float32, device=self.device))
+        return tensors[0], tensors[1], tensors[2]
+
     def predict(
         self,
         observation: np.ndarray | dict[str, np.ndarray],
@@ -196,25 +218,25 @@ class BEVPolicy(ActorCriticPolicy):
         :return: the actions (clipped to the action bounds) and the next state
         """
         self.set_training_mode(False)
-        if isinstance(observation, tuple) and len(observation) == 2 and isinstance(observation[1], dict):
-            raise ValueError(
-                "predict() got the (obs, info) tuple of a gymnasium reset(): pass only the observation "
-                "(gymnasium env: obs, info = env.reset(); SB3 VecEnv: obs = vec_env.reset())"
-            )
+        # no silent casts: float or NaN frames, a wrong shape or an (obs, info) tuple name the field (validation.py)
+        check_observation(observation, self.observation_space, "observation")
         obs_tensor, vectorized_env = self.obs_to_tensor(observation)
         n = obs_tensor.shape[0]
         if state is None:
             latent, prev_action = self.initial_state(n)
         else:
-            if len(state) != 3:
-                raise ValueError(
-                    f"state must be the (belief, stoch, previous action) of the last call, got {len(state)} arrays"
-                )
-            belief, stoch, prev = (th.as_tensor(np.asarray(x), dtype=th.float32, device=self.device) for x in state)
-            if belief.shape[0] != n:
-                raise ValueError(f"state holds {belief.shape[0]} envs but observation holds {n}")
+            belief, stoch, prev = self._check_state(state, n)
             latent, prev_action = RSSMState(belief, stoch, th.ones_like(stoch), stoch), prev
-        starts = np.zeros(n, dtype=bool) if episode_start is None else np.asarray(episode_start, dtype=bool).reshape(n)
+        if episode_start is None:
+            starts = np.zeros(n, dtype=bool)
+        else:
+            starts = np.asarray(episode_start)
+            if starts.size != n or not (starts.dtype == np.bool_ or np.isin(starts, (0, 1)).all()):
+                raise ValueError(
+                    f"episode_start must hold one bool per observation ({n}), got shape {starts.shape} "
+                    f"and dtype {starts.dtype}"
+                )
+            starts = starts.astype(bool).reshape(n)
         with th.no_grad():
             post = self.observe(
                 obs_tensor, latent, prev_action, th.as_tensor(starts, device=self.device), sample=not deterministic
