@@ -38,8 +38,9 @@ class RegisterAfterExec(Loader):
         finally:
             # From here on, rl_zoo3 looks exactly as if no hook had been there.
             module.__loader__ = self.loader
-            if getattr(module, "__spec__", None) is not None:
-                module.__spec__.loader = self.loader
+            spec = getattr(module, "__spec__", None)
+            if spec is not None:
+                spec.loader = self.loader
         register_or_warn(module)
 
 

@@ -176,7 +176,7 @@ def _check(deep: bool) -> None:
 
 
 def _wrap_experiment_manager(manager: type) -> None:
-    original = manager.__init__
+    original = getattr(manager, "__init__")  # noqa: B009  (mypy refuses manager.__init__ on a class object)
     if getattr(original, _MARK, False):
         return
     signature = inspect.signature(original)
@@ -191,7 +191,7 @@ def _wrap_experiment_manager(manager: type) -> None:
                 self.config = str(path)
 
     setattr(__init__, _MARK, True)
-    manager.__init__ = __init__
+    setattr(manager, "__init__", __init__)  # noqa: B010  (mypy refuses a plain assignment to __init__)
 
 
 class VecCostReport(VecEnvWrapper):
@@ -268,8 +268,8 @@ def register() -> None:
             )
             continue
         utils.ALGOS[name] = cls
-        hyperparams_opt.HYPERPARAMS_SAMPLER.setdefault(name, make_sampler(cls))
-        hyperparams_opt.HYPERPARAMS_CONVERTER.setdefault(name, make_converter(cls))
+        hyperparams_opt.HYPERPARAMS_SAMPLER.setdefault(name, make_sampler(cls))  # type: ignore[arg-type]
+        hyperparams_opt.HYPERPARAMS_CONVERTER.setdefault(name, make_converter(cls))  # type: ignore[arg-type]
     _wrap_experiment_manager(exp_manager.ExperimentManager)
     wrapped = _wrap_create_test_env(utils.create_test_env)
     utils.create_test_env = wrapped
