@@ -137,7 +137,8 @@ def tick_env_fn(rank: int = 0, **env_kwargs: Any) -> Callable[[], gym.Env]:
 
 def make_tick_vec_env(n_envs: int = 2, vec_env_cls: type[VecEnv] = DummyVecEnv, **env_kwargs: Any) -> VecEnv:
     """``n_envs`` TickEnvs, each in a CostMonitor (which checks rewards, costs and observations)."""
-    return vec_env_cls([tick_env_fn(rank, **env_kwargs) for rank in range(n_envs)])
+    vec_kwargs = {} if vec_env_cls is DummyVecEnv else {"start_method": "fork"}  # fork: no re-import per worker
+    return vec_env_cls([tick_env_fn(rank, **env_kwargs) for rank in range(n_envs)], **vec_kwargs)
 
 
 # ----- tiny hyperparameters, per algorithm, in one place -----------------------------------------------------------
@@ -274,19 +275,27 @@ def max_abs_delta(a: BaseAlgorithm, b: BaseAlgorithm) -> float:
 RESUME_PIECES = ("optimizer", "replay_buffer", "rng_torch", "rng_numpy", "rng_env")
 
 
-def resume_delta(name: str, tmp_dir: str, drop: str | None = None, seed: int = 0, iterations: int = 1) -> float:
+def resume_delta(
+    name: str,
+    tmp_dir: str,
+    drop: str | None = None,
+    seed: int = 0,
+    iterations: int = 1,
+    vec_env_cls: type[VecEnv] = DummyVecEnv,
+) -> float:
     """
     ``max |delta|`` between 2N steps in one go and N steps, save, load, N more (N = ``iterations`` iterations of
     ``learn()``, rounded up so that the TickEnv episodes end there), with one piece of the checkpoint dropped if
     ``drop`` is given.
 
     :param drop: None, or one of ``RESUME_PIECES`` (a piece that does not exist for ``name`` gives NaN)
+    :param vec_env_cls: ``DummyVecEnv`` or a ``SubprocVecEnv`` (class); the env RNG states then cross the pipes
     """
     th.set_num_threads(1)
-    reference = make_model(name, make_tick_vec_env(), seed=seed)
+    reference = make_model(name, make_tick_vec_env(vec_env_cls=vec_env_cls), seed=seed)
     n_steps = iterations * math.lcm(iteration_length(reference), 8 * reference.n_envs)  # TickEnv episodes: 8 steps
     reference.learn(2 * n_steps)
-    first = make_model(name, make_tick_vec_env(), seed=seed)
+    first = make_model(name, make_tick_vec_env(vec_env_cls=vec_env_cls), seed=seed)
     first.learn(n_steps)
     if drop == "replay_buffer" and not has_replay_buffer(first):
         return float("nan")
@@ -299,7 +308,9 @@ def resume_delta(name: str, tmp_dir: str, drop: str | None = None, seed: int = 0
     # a fresh RNG stream in between, as in a new process
     th.manual_seed(12345)
     np.random.seed(12345)
-    resumed = load_model(type(first), path, env=make_tick_vec_env(), device="cpu", restore_rng_state=restore)
+    resumed = load_model(
+        type(first), path, env=make_tick_vec_env(vec_env_cls=vec_env_cls), device="cpu", restore_rng_state=restore
+    )
     if has_replay_buffer(first) and drop != "replay_buffer":
         resumed.load_replay_buffer(buffer_path)
     if drop == "optimizer":

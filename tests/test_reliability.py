@@ -356,6 +356,28 @@ def test_exact_resume(tmp_path, name):
     assert resume_delta(name, str(tmp_path)) == 0.0
 
 
+@pytest.mark.parametrize("vec_env_cls", [SubprocVecEnv, GuardedSubprocVecEnv])
+def test_exact_resume_with_subproc_vec_env(tmp_path, vec_env_cls):
+    # the env RNG states are read and written through the worker pipes
+    assert resume_delta("latent_swppo", str(tmp_path), vec_env_cls=vec_env_cls) == 0.0
+    assert resume_delta("latent_swppo", str(tmp_path), drop="rng_env", vec_env_cls=vec_env_cls) > 0.0
+
+
+def test_replay_buffer_save_is_atomic(tmp_path, monkeypatch):
+    model = trained("latent_swppo", steps=32)
+    path = tmp_path / "replay.npz"
+    model.save_replay_buffer(path)
+    before = path.read_bytes()
+
+    def failing_savez(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(np, "savez", failing_savez)
+    with pytest.raises(OSError):
+        model.save_replay_buffer(path)
+    assert path.read_bytes() == before and sorted(os.listdir(tmp_path)) == ["replay.npz"]
+
+
 @pytest.mark.parametrize("piece", RESUME_PIECES)
 @pytest.mark.parametrize("name", ALGO_NAMES)
 def test_dropping_one_piece_of_the_checkpoint_is_detected(tmp_path, name, piece):
