@@ -16,7 +16,8 @@ any SB3 algorithm:
   seed-phase actions from it) and of every env's ``np_random`` (when the envs expose one) are saved with the model
   (attribute ``_rng_state`` of the ``data`` entry) and, by default, restored by :func:`load_checkpoint`, after SB3's
   own ``load()`` re-seeded them. The env's pending reset seeds are then cleared, so the first ``reset()`` after
-  loading continues the saved stream instead of re-seeding it.
+  loading continues the saved stream instead of re-seeding it. The env part needs the env at load time
+  (``load(path, env=env)``, with as many envs as were saved); an env given later by ``set_env`` keeps its own.
 
 :class:`PersistenceMixin` puts the two functions behind ``save()``/``load()``; LatentSWPPO and LatentPPO inherit
 it. For stock SB3 classes call the functions (``save_checkpoint(model, path)``,
