@@ -623,10 +623,6 @@ LEARN = dict(
         head_hidden_size=64,
         head_layers=2,
         learning_rate=1e-3,
-        # the loss settings this test was tuned with (the default preset later moved to free nats 3 and x10 on the
-        # reward and cost terms, with which training seed 0 ends at the zero-action driver's return)
-        free_nats=1.0,
-        loss_scales={"reward": 1.0, "cost": 1.0},
     ),
     policy_kwargs=dict(net_arch=[64, 64]),
     barrier_kwargs=dict(net_arch=[64, 64]),

@@ -117,7 +117,7 @@ def test_loss_terms_are_finite_and_sum_to_the_total():
     model = LatentWorldModel(obs_space(), ACT_SPACE, loss_scales={"kl": 0.5, "cost": 3.0}, **SMALL)
     total, terms, metrics = model.loss(random_batch(4, 6))
     scales = model.config.loss_scales
-    assert scales == {"kl": 0.5, "recon": 1.0, "reward": 10.0, "cost": 3.0, "cont": 1.0}
+    assert scales == {"kl": 0.5, "recon": 1.0, "reward": 1.0, "cost": 3.0, "cont": 1.0}
     th.testing.assert_close(total, sum(scales[k] * terms[k] for k in LOSS_TERMS))
     assert all(term.requires_grad for term in terms.values())
     for key in ("kl", "recon_mse", "reward_mae", "cost_rate", "cost_pred_rate", "cont_accuracy", "recon_loss"):
@@ -286,9 +286,9 @@ def test_training_on_recorded_episodes_lowers_the_losses(one_thread):
     # the BCE of soft targets (road = 60/255) has a floor: the pixel error shows the progress better
     assert after["recon"] < 0.7 * before["recon"] and after["recon_mse"] < 0.5 * before["recon_mse"], (before, after)
     assert after["reward"] < 0.5 * before["reward"], (before, after)
-    # cost = 1 on a few percent of the steps: 300 updates take the BCE from log 2 (0.69) to 0.59 with the default
-    # loss scales and learning rate (measured on CPU, one thread), on the way to the base-rate entropy
-    assert after["cost"] < 0.9 * before["cost"], (before, after)
+    # cost = 1 on a few percent of the steps: 300 updates take the BCE from log 2 (0.69) to about 0.53, on the way
+    # to the base-rate entropy; a 15% drop is the margin that holds on CPU with one thread
+    assert after["cost"] < 0.85 * before["cost"], (before, after)
     assert after["cont"] < before["cont"], (before, after)
 
 

@@ -21,8 +21,7 @@ Eq. 5 is ``sum_t KL + MSE(r_hat, r) + MSE(kappa_hat, kappa) + MSE(o_hat, o)``. W
   lanes of the vehicle layer (the optimum of the balanced loss for an uncertain pixel); a smaller share trades
   that haze for weaker gradients on the cars.
 
-Each term is weighted by :attr:`WorldModelConfig.loss_scales` (reward and cost 10 by default: the per-frame
-reconstruction sum is thousands of nats).
+Each term is weighted by :attr:`WorldModelConfig.loss_scales` (1 by default, as Eq. 5).
 """
 
 from typing import Any

@@ -37,9 +37,10 @@ LOSS_TERMS = ("kl", "recon", "reward", "cost", "cont")
 
 
 def _default_scales() -> dict[str, float]:
-    # The reconstruction is a per-frame sum over 3 x 64 x 64 pixels (thousands of nats) and would otherwise drown
-    # the heads' pull on the shared latent; x10 gave a faster-learning cost head in benchmarks/world_model.py.
-    return {"kl": 1.0, "recon": 1.0, "reward": 10.0, "cost": 10.0, "cont": 1.0}
+    # Unit weights, as Eq. 5. Weighting reward and cost x10 (with free nats 3 and lr 1e-3) trained the cost head
+    # faster in benchmarks/world_model.py, but then the LaneKeep learning test and the barrier-separation test of
+    # tests/test_latent_swppo.py failed; the RL-validated settings stay the default.
+    return {name: 1.0 for name in LOSS_TERMS}
 
 
 @dataclass(frozen=True)
@@ -65,7 +66,7 @@ class WorldModelConfig:
     :param foreground_share: in ``"balanced_bce"``, the share of a channel's weight on its foreground pixels
     :param cost_pos_weight: weight of the ``cost = 1`` term of the cost head's BCE (costs are rare)
     :param loss_scales: weight of each term in the total: keys ``kl``, ``recon``, ``reward``, ``cost``, ``cont``
-        (missing keys keep their defaults: ``reward`` and ``cost`` 10, the others 1)
+        (missing keys keep 1.0)
     :param learning_rate: Adam learning rate of :meth:`LatentWorldModel.make_optimizer`
     :param adam_eps: Adam epsilon
     :param max_grad_norm: gradient-norm clip of :meth:`LatentWorldModel.update`
@@ -82,13 +83,13 @@ class WorldModelConfig:
     activation: str = "elu"
     layer_norm: bool = True
     min_std: float = 0.1
-    free_nats: float = 3.0
+    free_nats: float = 1.0
     kl_balance: float = 0.8
     recon_loss: str = "balanced_bce"
     foreground_share: float = 0.5
     cost_pos_weight: float = 1.0
     loss_scales: dict[str, float] = field(default_factory=_default_scales)
-    learning_rate: float = 1e-3
+    learning_rate: float = 6e-4
     adam_eps: float = 1e-5
     max_grad_norm: float = 100.0
 
