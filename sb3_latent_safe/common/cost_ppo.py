@@ -34,6 +34,8 @@ from torch.nn import functional as F
 from sb3_latent_safe.common.callbacks import EpisodeCostCallback
 from sb3_latent_safe.common.cost_rollout_buffer import CostRolloutBuffer, CostRolloutBufferSamples
 from sb3_latent_safe.common.monitor import CostMonitor, step_cost
+from sb3_latent_safe.common.persistence import PersistenceMixin
+from sb3_latent_safe.common.validation import InputCheckMixin
 
 __all__ = ["CostPPO", "check_argument", "ppo_loss"]
 
@@ -90,9 +92,12 @@ def ppo_loss(
     }
 
 
-class CostPPO(PPO):
+class CostPPO(PersistenceMixin, InputCheckMixin, PPO):
     """
     PPO with the cost plumbing of the module docstring; not meant to be used on its own (it trains like PPO).
+
+    Like LatentSWPPO, it saves atomically with the RNG states, reports damaged checkpoints clearly and checks the
+    observations given to ``predict`` (:mod:`sb3_latent_safe.common.persistence`, :mod:`~.validation`).
 
     Takes PPO's arguments. ``rollout_buffer_class`` must be a :class:`CostRolloutBuffer` (sub)class; the default is
     the class attribute ``rollout_buffer_default``.
