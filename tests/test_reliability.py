@@ -466,12 +466,13 @@ def test_ctrl_c_during_learn_leaves_a_loadable_checkpoint(tmp_path, name):
         text=True,
     )
     try:
-        deadline = time.monotonic() + 120
+        # generous limits: in a full-suite run on a loaded 2-core machine the 60 s used before once ran out
+        deadline = time.monotonic() + 300
         while time.monotonic() < deadline and len(list(checkpoints.glob("ckpt_*.zip"))) < 3:
             assert process.poll() is None, process.communicate()
             time.sleep(0.05)
         process.send_signal(signal.SIGINT)  # Ctrl-C, while it is saving every 8 steps
-        _, stderr = process.communicate(timeout=60)
+        _, stderr = process.communicate(timeout=240)
     finally:
         process.kill()
     assert "KeyboardInterrupt" in stderr, stderr
