@@ -117,7 +117,8 @@ def main() -> None:
     lines = [
         f"Command: `python benchmarks/env_throughput.py --steps {args.steps}`",
         "",
-        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {sys.version.split()[0]}",
+        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"Python {sys.version.split()[0]}",
         "",
         "| scenario | sim steps/s | full steps/s | stock grayscale obs ms | BEV render ms | render / sim | (full - sim) / sim |",
         "|---|---|---|---|---|---|---|",

@@ -98,7 +98,8 @@ def drivers_report(args: Args) -> None:
             handle.write(
                 f"| {r['scenario']} | {r['driver']} | {r['length_mean']:.1f} ± {r['length_std']:.1f} | "
                 f"{r['return_mean']:.1f} ± {r['return_std']:.1f} | {r['cost_mean']:.1f} ± {r['cost_std']:.1f} | "
-                f"{r['route_completion_mean']:.1f} ± {r['route_completion_std']:.1f} | {r['completed']:.0%} | {r['endings']} |\n"
+                f"{r['route_completion_mean']:.1f} ± {r['route_completion_std']:.1f} | {r['completed']:.0%} | "
+                f"{r['endings']} |\n"
             )
 
 

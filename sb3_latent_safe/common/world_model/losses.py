@@ -15,8 +15,9 @@ Eq. 5 is ``sum_t KL + MSE(r_hat, r) + MSE(kappa_hat, kappa) + MSE(o_hat, o)``. W
   channels are layers in [0, 255], read as Bernoulli targets ``o / 255``; in each frame and channel the
   foreground pixels (value > 0) share a fraction ``foreground_share`` of the channel's weight and the background
   pixels the rest (in SafeBEV's rgb mode a channel holds several layers: channel 2 is every actor, channel 0 the
-  map; in semantic mode each channel is one layer). The weights of a channel sum to ``H * W``, so the term is on the scale of a per-frame *sum*
-  of per-pixel losses, as in Dreamer, which keeps it comparable to the KL in nats. With the default
+  map; in semantic mode each channel is one layer). The weights of a channel sum to ``H * W``, so the term is on
+  the scale of a per-frame *sum* of per-pixel losses, as in Dreamer, which keeps it comparable to the KL in nats.
+  With the default
   ``foreground_share = 0.5`` a decoder that does not yet know where the cars are paints a faint haze over the
   lanes of the vehicle layer (the optimum of the balanced loss for an uncertain pixel); a smaller share trades
   that haze for weaker gradients on the cars.
