@@ -120,7 +120,8 @@ def main() -> None:
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"Python {sys.version.split()[0]}",
         "",
-        "| scenario | sim steps/s | full steps/s | stock grayscale obs ms | BEV render ms | render / sim | (full - sim) / sim |",
+        "| scenario | sim steps/s | full steps/s | stock grayscale obs ms | BEV render ms | render / sim "
+        "| (full - sim) / sim |",
         "|---|---|---|---|---|---|---|",
     ]
     worst_render, worst_full = 0.0, 0.0
