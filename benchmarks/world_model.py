@@ -12,7 +12,7 @@ Prints and writes (``--output``) in one run:
 Data come from a SafeBEV env when ``sb3_latent_safe.envs`` imports (driven by a mix of a noisy scripted driver
 and a random one, so that crashes and other costs occur), else from the synthetic generator; the output says which.
 
-    python benchmarks/world_model.py                      # about 10-15 minutes on a 2-core CPU
+    python benchmarks/world_model.py                      # about 20-25 minutes on a 2-core CPU
     python benchmarks/world_model.py --updates 50 --train-steps 800 --test-steps 400 --output /tmp/wm.txt  # smoke run
 """
 
@@ -52,7 +52,7 @@ class Args:
     """held-out real steps (other seeds)"""
     random_driver_fraction: float = 0.25
     """fraction of episodes driven by uniform random actions (the others: the scripted driver plus noise)"""
-    updates: int = 800
+    updates: int = 1600
     """world-model updates before the held-out evaluation"""
     eval_preset: str = "default"
     """preset trained for the quality figures"""
