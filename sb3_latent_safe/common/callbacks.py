@@ -38,7 +38,8 @@ from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
+from stable_baselines3.common.type_aliases import MaybeCallback
 
 from sb3_latent_safe.common.monitor import MISSING_COST_MODES, step_cost
 
@@ -114,3 +115,24 @@ class EpisodeCostCallback(BaseCallback):
             self.logger.record("rollout/ep_cost_mean", self._ep_cost_mean)
         if self.total_steps > 0:
             self.logger.record("rollout/cost_rate", self.total_cost / self.total_steps)
+
+
+def with_episode_cost_callback(callback: MaybeCallback) -> list[BaseCallback]:
+    """
+    ``callback`` (any form SB3's ``learn`` accepts) as a list, with an :class:`EpisodeCostCallback` appended unless
+    the caller already gave one: our algorithms log ``rollout/ep_cost_mean`` and ``rollout/cost_rate`` beside
+    ``ep_rew_mean`` without extra setup. Pass the result on to SB3's ``_init_callback``.
+    """
+    if callback is None:
+        callbacks: list[BaseCallback] = []
+    elif isinstance(callback, CallbackList):
+        callbacks = list(callback.callbacks)
+    elif isinstance(callback, list):
+        callbacks = list(callback)
+    elif isinstance(callback, BaseCallback):
+        callbacks = [callback]
+    else:
+        callbacks = [ConvertCallback(callback)]
+    if not any(isinstance(cb, EpisodeCostCallback) for cb in callbacks):
+        callbacks.append(EpisodeCostCallback())
+    return callbacks

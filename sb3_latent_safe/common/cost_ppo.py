@@ -20,7 +20,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import PPO
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import is_wrapped
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
@@ -31,7 +31,7 @@ from stable_baselines3.common.vec_env.patch_gym import _patch_env
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_latent_safe.common.callbacks import EpisodeCostCallback
+from sb3_latent_safe.common.callbacks import with_episode_cost_callback
 from sb3_latent_safe.common.cost_rollout_buffer import CostRolloutBuffer, CostRolloutBufferSamples
 from sb3_latent_safe.common.monitor import CostMonitor, step_cost
 from sb3_latent_safe.common.persistence import PersistenceMixin
@@ -146,19 +146,7 @@ class CostPPO(PersistenceMixin, InputCheckMixin, PPO):
 
     def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
         # rollout/ep_cost_mean and rollout/cost_rate beside ep_rew_mean, unless the caller already logs them
-        if callback is None:
-            callbacks: list[BaseCallback] = []
-        elif isinstance(callback, CallbackList):
-            callbacks = list(callback.callbacks)
-        elif isinstance(callback, list):
-            callbacks = list(callback)
-        elif isinstance(callback, BaseCallback):
-            callbacks = [callback]
-        else:
-            callbacks = [ConvertCallback(callback)]
-        if not any(isinstance(cb, EpisodeCostCallback) for cb in callbacks):
-            callbacks.append(EpisodeCostCallback())
-        return super()._init_callback(callbacks, progress_bar)
+        return super()._init_callback(with_episode_cost_callback(callback), progress_bar)
 
     # ----- collection ---------------------------------------------------------------------------------------------
 
