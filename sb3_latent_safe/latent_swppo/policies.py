@@ -6,7 +6,10 @@ The policy owns three parts, each with its own optimizer:
 - ``world_model`` (:class:`~sb3_latent_safe.common.world_model.LatentWorldModel`, ``world_model_optimizer``):
   encodes BEV frames and filters them into the latent state ``z_t = (h_t, s_t)``;
 - the actor and critic of SB3's ``ActorCriticPolicy`` (``optimizer``): MLPs on the latent features
-  ``[h_t, s_t]``, a diagonal Gaussian over actions and a value ``v(z_t)``;
+  ``[h_t, s_t]``, a diagonal Gaussian over actions and a value ``v(z_t)``. The Gaussian's mean is squashed into
+  the action bounds (``bounded_mean``, as in the Dreamer family) because the dynamics only see clipped actions:
+  a mean that drifts past a bound gets no return signal back, since every sample clips to the same action. In
+  imagination, with many PPO steps per real step, it did drift: full brake, mean -4, after 9k env steps;
 - ``barrier`` (:class:`~sb3_latent_safe.common.barrier.BarrierNetwork`, ``barrier_optimizer``): ``B(z_t)``.
 
 Inputs differ by method, as in sb3-contrib's recurrent policies: :meth:`BEVPolicy.predict` takes frames and a
@@ -20,6 +23,7 @@ from typing import Any
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.distributions import Distribution
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import Schedule
@@ -67,6 +71,8 @@ class BEVPolicy(ActorCriticPolicy):
         ``world_model_optimizer``)
     :param barrier_kwargs: ``net_arch`` and ``activation_fn`` of the
         :class:`~sb3_latent_safe.common.barrier.BarrierNetwork`
+    :param bounded_mean: squash the Gaussian's mean into the action bounds, ``centre + half_range * tanh(x)``
+        (the samples are not squashed: they are clipped, as in the env); False gives SB3's unbounded mean
     """
 
     world_model: LatentWorldModel
@@ -86,9 +92,15 @@ class BEVPolicy(ActorCriticPolicy):
         optimizer_kwargs: dict[str, Any] | None = None,
         world_model_kwargs: dict[str, Any] | None = None,
         barrier_kwargs: dict[str, Any] | None = None,
+        bounded_mean: bool = True,
     ):
         if use_sde:
             raise ValueError("BEVPolicy does not support gSDE: use_sde must be False")
+        if bounded_mean and not (np.isfinite(action_space.low).all() and np.isfinite(action_space.high).all()):
+            raise ValueError(
+                f"bounded_mean=True needs finite action bounds, got low={action_space.low}, high={action_space.high}: "
+                "bound the action space or pass policy_kwargs=dict(bounded_mean=False)"
+            )
         world_model_kwargs = dict(world_model_kwargs or {})
         if "device" in world_model_kwargs:
             raise ValueError("world_model_kwargs must not hold 'device': the algorithm's device argument places the model")
@@ -115,6 +127,11 @@ class BEVPolicy(ActorCriticPolicy):
         # self.optimizer, made by _build() above, covers the actor and critic only: the world model and the barrier
         # are added after it and get their own optimizers.
         self.world_model_kwargs = world_model_kwargs
+        self.bounded_mean = bounded_mean
+        low, high = (th.as_tensor(bound, dtype=th.float32) for bound in (action_space.low, action_space.high))
+        # not persistent: derived from the action space, so checkpoints keep the same state_dict keys
+        self.register_buffer("_action_centre", (high + low) / 2 if bounded_mean else th.zeros_like(low), persistent=False)
+        self.register_buffer("_action_half_range", (high - low) / 2 if bounded_mean else th.ones_like(low), persistent=False)
         self.barrier_kwargs = dict(barrier_kwargs or {})
         self.world_model = world_model
         self.barrier = BarrierNetwork(world_model.feature_dim, **self.barrier_kwargs)
@@ -129,8 +146,17 @@ class BEVPolicy(ActorCriticPolicy):
             data.pop(key, None)
         for key in ("squash_output", "full_std", "use_expln"):  # gSDE options, which BEVPolicy does not take
             data.pop(key, None)
-        data.update(world_model_kwargs=self.world_model_kwargs, barrier_kwargs=self.barrier_kwargs)
+        data.update(
+            world_model_kwargs=self.world_model_kwargs, barrier_kwargs=self.barrier_kwargs, bounded_mean=self.bounded_mean
+        )
         return data
+
+    def _get_action_dist_from_latent(self, latent_pi: th.Tensor) -> Distribution:
+        """SB3's diagonal Gaussian, with its mean squashed into the action bounds when ``bounded_mean``."""
+        mean_actions = self.action_net(latent_pi)
+        if self.bounded_mean:
+            mean_actions = self._action_centre + self._action_half_range * th.tanh(mean_actions)
+        return self.action_dist.proba_distribution(mean_actions, self.log_std)  # type: ignore[call-arg]
 
     def actor_critic_parameters(self) -> list[nn.Parameter]:
         """:return: the parameters of the actor and critic (those of ``optimizer``), without world model and barrier"""
