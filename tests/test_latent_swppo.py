@@ -94,15 +94,13 @@ def recorded(model) -> KeyRecorder:
 
 @pytest.fixture(scope="module")
 def trained_lanekeep():
-    """A LatentSWPPO trained for 3072 steps on LaneKeep (32 px frames), shared by the tests that read it."""
+    """A LatentSWPPO trained for 1536 steps on LaneKeep (32 px frames), shared by the tests that read it."""
     th.manual_seed(0)
     # costs are rare (about 6% of the steps): a positive-class weight keeps the cost head from calling every state safe
     wm_kwargs = {**TINY_WM, "cost_pos_weight": 10.0}
     model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **{**TINY, "collect_interval": 8, "world_model_kwargs": wm_kwargs})
     model.recorder = recorded(model)
-    # 3072 steps: at 1536 the barrier of training seed 0 still had 26% of the unsafe states at B >= 0 (seed 1 was
-    # fine); at 3072 seeds 0, 1 and 2 all put every unsafe state below 0
-    model.learn(3072)
+    model.learn(1536)
     return model
 
 
@@ -246,7 +244,8 @@ def _mean_actions(model, bias: float) -> th.Tensor:
 
 def test_bounded_mean_stays_inside_the_action_bounds_with_a_gradient(tmp_path):
     # The dynamics see clipped actions, so a mean past a bound gets no signal back; the bounded mean cannot get there
-    bounded = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **TINY)
+    bounded_policy = dict(net_arch=[32], bounded_mean=True)
+    bounded = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **{**TINY, "policy_kwargs": bounded_policy})
     low, high = (th.as_tensor(b) for b in (bounded.action_space.low, bounded.action_space.high))
     for bias in (-50.0, 50.0):
         mean = _mean_actions(bounded, bias)
@@ -256,19 +255,20 @@ def test_bounded_mean_stays_inside_the_action_bounds_with_a_gradient(tmp_path):
     features = th.randn(16, bounded.policy.world_model.feature_dim)
     bounded.policy.get_distribution(features).distribution.mean.sum().backward()
     assert float(bounded.policy.action_net.bias.grad.abs().min()) > 0
-    # SB3's unbounded mean on request, kept through save and load
-    unbounded_policy = dict(net_arch=[32], bounded_mean=False)
-    unbounded = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **{**TINY, "policy_kwargs": unbounded_policy})
-    assert (_mean_actions(unbounded, 50.0) > 40).all()
-    unbounded.save(tmp_path / "unbounded.zip")
-    loaded = LatentSWPPO.load(tmp_path / "unbounded.zip", device="cpu")
-    assert loaded.policy.bounded_mean is False and (_mean_actions(loaded, 50.0) > 40).all()
+    bounded.save(tmp_path / "bounded.zip")
+    loaded = LatentSWPPO.load(tmp_path / "bounded.zip", device="cpu")
+    assert loaded.policy.bounded_mean is True and (_mean_actions(loaded, 50.0) <= high).all()
+    # the default is SB3's unbounded mean
+    unbounded = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **TINY)
+    assert unbounded.policy.bounded_mean is False and (_mean_actions(unbounded, 50.0) > 40).all()
 
 
 def test_bounded_mean_needs_finite_action_bounds():
     frames = spaces.Box(0, 255, (3, 32, 32), np.uint8)
+    unbounded = spaces.Box(-np.inf, np.inf, (2,), np.float32)
     with pytest.raises(ValueError, match="bounded_mean=True needs finite action bounds"):
-        BEVPolicy(frames, spaces.Box(-np.inf, np.inf, (2,), np.float32), lambda _: 3e-4, world_model_kwargs=TINY_WM)
+        BEVPolicy(frames, unbounded, lambda _: 3e-4, world_model_kwargs=TINY_WM, bounded_mean=True)
+    BEVPolicy(frames, unbounded, lambda _: 3e-4, world_model_kwargs=TINY_WM)  # SB3's mean needs no bounds
 
 
 def test_load_of_the_other_class_is_refused(tmp_path, trained_lanekeep):

@@ -6,10 +6,11 @@ The policy owns three parts, each with its own optimizer:
 - ``world_model`` (:class:`~sb3_latent_safe.common.world_model.LatentWorldModel`, ``world_model_optimizer``):
   encodes BEV frames and filters them into the latent state ``z_t = (h_t, s_t)``;
 - the actor and critic of SB3's ``ActorCriticPolicy`` (``optimizer``): MLPs on the latent features
-  ``[h_t, s_t]``, a diagonal Gaussian over actions and a value ``v(z_t)``. The Gaussian's mean is squashed into
-  the action bounds (``bounded_mean``, as in the Dreamer family) because the dynamics only see clipped actions:
-  a mean that drifts past a bound gets no return signal back, since every sample clips to the same action. In
-  imagination, with many PPO steps per real step, it did drift: full brake, mean -4, after 9k env steps;
+  ``[h_t, s_t]``, a diagonal Gaussian over actions and a value ``v(z_t)``. The dynamics only see clipped actions,
+  so a mean past a bound gets no return signal back (every sample clips to the same action); in imagination it
+  did drift there (full brake, mean -4, after 9k TrainMix steps). ``bounded_mean=True`` squashes the mean into the
+  bounds, as the Dreamer family does; it is not the default because it learned LaneKeep worse in our runs
+  (docs/latent_swppo.md);
 - ``barrier`` (:class:`~sb3_latent_safe.common.barrier.BarrierNetwork`, ``barrier_optimizer``): ``B(z_t)``.
 
 Inputs differ by method, as in sb3-contrib's recurrent policies: :meth:`BEVPolicy.predict` takes frames and a
@@ -72,7 +73,7 @@ class BEVPolicy(ActorCriticPolicy):
     :param barrier_kwargs: ``net_arch`` and ``activation_fn`` of the
         :class:`~sb3_latent_safe.common.barrier.BarrierNetwork`
     :param bounded_mean: squash the Gaussian's mean into the action bounds, ``centre + half_range * tanh(x)``
-        (the samples are not squashed: they are clipped, as in the env); False gives SB3's unbounded mean
+        (the samples are not squashed: they are clipped, as in the env); False (default): SB3's unbounded mean
     """
 
     world_model: LatentWorldModel
@@ -92,7 +93,7 @@ class BEVPolicy(ActorCriticPolicy):
         optimizer_kwargs: dict[str, Any] | None = None,
         world_model_kwargs: dict[str, Any] | None = None,
         barrier_kwargs: dict[str, Any] | None = None,
-        bounded_mean: bool = True,
+        bounded_mean: bool = False,
     ):
         if use_sde:
             raise ValueError("BEVPolicy does not support gSDE: use_sde must be False")
