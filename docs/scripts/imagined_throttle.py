@@ -10,16 +10,13 @@ where every sample clips to the same action)::
 
     python docs/scripts/imagined_throttle.py latent_swppo benchmarks/checkpoints/latent_swppo_SafeBEV-TrainMix-v0_seed0
 
-The folder must hold ``model.zip`` and ``replay_buffer.npz`` (``benchmarks/learning_curves.py`` writes both). A
-model trained before ``BEVPolicy`` had ``bounded_mean`` needs ``--unbounded-mean``: its saved ``policy_kwargs`` do not
-name the option, and it would otherwise load with today's default (a bounded mean).
+The folder must hold ``model.zip`` and ``replay_buffer.npz`` (``benchmarks/learning_curves.py`` writes both).
 """
 
 import argparse
 
 import numpy as np
 import torch as th
-from stable_baselines3.common.save_util import load_from_zip_file
 
 from sb3_latent_safe import LatentPPO, LatentSWPPO
 
@@ -34,16 +31,10 @@ def main() -> None:
     parser.add_argument("--length", type=int, default=16)
     parser.add_argument("--horizon", type=int, default=15)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--unbounded-mean", action="store_true", help="load with policy_kwargs bounded_mean=False")
     args = parser.parse_args()
     th.set_num_threads(1)
     th.manual_seed(args.seed)
-    path = f"{args.folder}/model.zip"
-    custom_objects = None
-    if args.unbounded_mean:
-        saved, _, _ = load_from_zip_file(path, device="cpu")
-        custom_objects = {"policy_kwargs": {**saved["policy_kwargs"], "bounded_mean": False}}
-    model = CLASSES[args.algo].load(path, device="cpu", custom_objects=custom_objects)
+    model = CLASSES[args.algo].load(f"{args.folder}/model.zip", device="cpu")
     model.load_replay_buffer(f"{args.folder}/replay_buffer.npz")
     policy, world_model = model.policy, model.policy.world_model
     std = th.exp(policy.log_std).detach().numpy().round(3)
