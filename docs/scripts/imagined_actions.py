@@ -1,14 +1,14 @@
 """
-What a trained latent agent's world model believes about throttle, and where its policy's mean sits: the diagnosis of
-the collapse quoted in docs/latent_swppo.md.
+What a trained latent agent's world model believes about throttle and steering, and where its policy's mean sits: the
+diagnosis of the collapse quoted in docs/latent_swppo.md.
 
 From ``B x L`` posterior states of chunks sampled from the saved replay buffer, it imagines ``H`` steps under the
-policy and under the same policy with its throttle (action 0) fixed, and prints the imagined ``H``-step discounted
-return (with and without the value bootstrap), the reward, cost probability and continuation per step, and the
-percentiles of the policy's mean action before clipping (an unbounded Gaussian mean can sit far past the bounds,
-where every sample clips to the same action)::
+policy and under the same policy with its throttle (action 0) or its steering (action 1) fixed, and prints the
+imagined ``H``-step discounted return (with and without the value bootstrap), the reward, cost probability and
+continuation per step, and the percentiles of the policy's mean action before clipping (an unbounded Gaussian mean
+can sit far past the bounds, where every sample clips to the same action)::
 
-    python docs/scripts/imagined_throttle.py latent_swppo benchmarks/checkpoints/latent_swppo_SafeBEV-TrainMix-v0_seed0
+    python docs/scripts/imagined_actions.py latent_swppo benchmarks/checkpoints/latent_swppo_SafeBEV-TrainMix-v0_seed0
 
 The folder must hold ``model.zip`` and ``replay_buffer.npz`` (``benchmarks/learning_curves.py`` writes both).
 """
@@ -44,13 +44,15 @@ def main() -> None:
         start = world_model.compute_loss(batch).posterior.detach()
         print(f"replay batch: real reward/step {batch.rewards.mean():.3f}, real cost/step {batch.costs.mean():.3f}")
         discount = model.gamma ** th.arange(args.horizon)
-        for name, throttle in [("policy", None), ("throttle -1", -1.0), ("throttle 0", 0.0), ("throttle +1", 1.0)]:
+        fixed = [(None, None), (0, -1.0), (0, 0.0), (0, 1.0), (1, -1.0), (1, 0.0), (1, 1.0)]
+        for index, value in fixed:
+            name = "policy" if index is None else f"{('throttle', 'steering')[index]} {value:+.0f}"
 
-            def act(features: th.Tensor, throttle: float | None = throttle) -> th.Tensor:
+            def act(features: th.Tensor, index: int | None = index, value: float | None = value) -> th.Tensor:
                 actions = policy.get_distribution(features).get_actions()
-                if throttle is not None:
+                if index is not None:
                     actions = actions.clone()
-                    actions[:, 0] = throttle
+                    actions[:, index] = value
                 return actions
 
             states, actions = world_model.rssm.imagine(start, act, args.horizon)
@@ -62,7 +64,8 @@ def main() -> None:
             returns = (rewards * weights * discount).sum(1)
             bootstrap = model.gamma**args.horizon * th.prod(cont, 1) * policy.predict_values(features[:, -1]).squeeze(-1)
             print(
-                f"{name:12s} throttle sent {actions[..., 0].clamp(-1, 1).mean():+.2f}  H-step return {returns.mean():6.2f}"
+                f"{name:12s} sent: throttle {actions[..., 0].clamp(-1, 1).mean():+.2f}, |steering| "
+                f"{actions[..., 1].clamp(-1, 1).abs().mean():.2f}  H-step return {returns.mean():6.2f}"
                 f"  with bootstrap {(returns + bootstrap).mean():6.2f}  reward/step {rewards.mean():.3f}"
                 f"  cost/step {costs.mean():.3f}  continuation {cont[:, 1:].mean():.3f}"
             )
