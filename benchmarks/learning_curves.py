@@ -461,6 +461,34 @@ def _smooth(values: np.ndarray, window: int) -> np.ndarray:
     return out
 
 
+def trailing_mean(curve: dict[str, np.ndarray], key: str, window_steps: float) -> np.ndarray:
+    """At every row, the mean of ``key`` over the rows of the last ``window_steps`` env steps (nan cells ignored).
+
+    At the last row with ``window_steps = FINAL_FRACTION * last step`` this is ``final_value``."""
+    steps, values = curve["env_steps"], curve[key]
+    out = np.full(len(steps), np.nan)
+    for i, step in enumerate(steps):
+        chunk = values[: i + 1][steps[: i + 1] >= step - window_steps]
+        chunk = chunk[~np.isnan(chunk)]
+        if len(chunk):
+            out[i] = chunk.mean()
+    return out
+
+
+def steps_to_reach(by_seed: dict[int, dict[str, np.ndarray]], target: float, window_steps: float) -> float:
+    """First env step, among those every seed reached, at which the mean over seeds of the trailing-window return
+    reaches ``target``; nan if never. With PPO's final return as ``target`` and the final window as
+    ``window_steps``, PPO itself reaches it at its last step at the latest."""
+    n = min(len(c["env_steps"]) for c in by_seed.values())
+    steps = next(iter(by_seed.values()))["env_steps"][:n]
+    per_seed = np.array([trailing_mean(c, "ep_return_mean", window_steps)[:n] for c in by_seed.values()])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-nan columns: no episode ended there yet
+        mean = np.nanmean(per_seed, axis=0)
+    hits = np.flatnonzero(mean >= target - 1e-9)  # PPO's own last step equals the target up to rounding
+    return float(steps[hits[0]]) if len(hits) else float("nan")
+
+
 def plot(folder: str, png: str, env_id: str, smooth: int = 5) -> None:
     """Return, EpCost and CostRate against env steps (top) and wall-clock hours (bottom); mean ± std over seeds."""
     import matplotlib
@@ -521,6 +549,26 @@ def summary(folder: str, env_id: str) -> str:
             f"{cell([c['cost_rate'][-1] for c in by_seed.values()], 4)} | "
             f"{cell([w / 3600 for w in walls])} | {cell([s / w for s, w in zip(last_steps, walls, strict=True)], 1)} |"
         )
+    if "ppo" in data:  # the issue's sample-efficiency goal: PPO's final return with several times fewer env steps
+        target = float(np.nanmean([final_value(c, "ep_return_mean") for c in data["ppo"].values()]))
+        window = FINAL_FRACTION * max(c["env_steps"][-1] for c in data["ppo"].values())
+        ppo_steps = steps_to_reach(data["ppo"], target, window)
+        lines += [
+            "",
+            f"Env steps until the training return, averaged as the final return is (mean over the last {window:.0f} "
+            f"env steps, then over seeds), first reaches PPO's final return, {target:.2f}; ratio = PPO's steps / "
+            "the algorithm's steps (> 1: fewer env steps than PPO):",
+            "",
+            "| algo | env steps to PPO's final return | ratio |",
+            "|---|---|---|",
+        ]
+        for algo, by_seed in data.items():
+            steps = steps_to_reach(by_seed, target, window)
+            reached = not np.isnan(steps)
+            lines.append(
+                f"| {algo} | {f'{steps:.0f}' if reached else 'not reached'} | "
+                f"{f'{ppo_steps / steps:.2f}' if reached and not np.isnan(ppo_steps) else '-'} |"
+            )
     lines += ["", "Commands (per run, every session that trained it):", ""]
     for path in commands:
         with open(path) as file:
