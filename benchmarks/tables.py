@@ -164,7 +164,7 @@ def _runs_note(episodes: Sequence[EpisodeRow]) -> str:
         seeds = sorted({row.eval_seed for row in rows})
         per = {}
         for row in rows:
-            per[(row.run, row.scenario)] = per.get((row.run, row.scenario), 0) + 1
+            per[(row.run_key, row.scenario)] = per.get((row.run_key, row.scenario), 0) + 1
         parts.append(
             f"{label}: {models} model(s) x evaluation seeds {seeds}, {min(per.values())}-{max(per.values())} "
             f"episodes per run and scenario"

@@ -379,7 +379,7 @@ def markdown_report(csv_paths: str | Sequence[str], title: str | None = None) ->
     scenarios = list(dict.fromkeys(row.scenario for row in episodes))
     lines = [f"## {title}", ""] if title else []
     runs = {label: len(by_run) for label, by_run in grouped.items()}
-    per_run_counts = {(row.label, row.run) for row in episodes}
+    per_run_counts = {(row.label, row.run_key) for row in episodes}
     lines += [
         f"Scenarios: {', '.join(scenarios)}. Episodes: {len(episodes)} "
         f"({', '.join(f'{label}: {n} run(s)' for label, n in runs.items())}; a run is one (model, evaluation seed) "

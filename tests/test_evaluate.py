@@ -25,7 +25,7 @@ from sb3_latent_safe.evaluate import (
     run_episode,
 )
 from sb3_latent_safe.evaluation.metrics import INFRACTION_KEYS, driving_score, infraction_score, route_completion
-from sb3_latent_safe.evaluation.results import EPISODE_COLUMNS, read_episodes
+from sb3_latent_safe.evaluation.results import EPISODE_COLUMNS, group_runs, read_episodes
 
 ENV = "SafeBEV-LaneKeep-v0"  # no traffic: an episode takes well under a second
 TINY_LATENT = dict(
@@ -184,6 +184,18 @@ def test_resume_keeps_episodes_and_runs_the_missing_ones(models, tmp_path):
     assert len(rows) == 2 and rows[0] == first[0] and rows[1]["episode"] == "1"
     main([*base, "--episodes", "1", "--no-progress"])  # without --resume the CSV starts afresh
     assert read_csv(tmp_path / "PPO.csv") == first
+
+
+def test_models_evaluated_in_separate_calls_into_one_csv_are_separate_runs(models, tmp_path):
+    # benchmarks/tables.py --evaluate adds models as their training ends: every call numbers its models from 0
+    for name in ("ppo0", "ppo1"):
+        main(["--algo", "ppo", "--model", models[name], "--scenarios", ENV, "--seeds", "0", "--episodes", "1",
+              "--out", str(tmp_path), "--no-progress", "--resume"])  # fmt: skip
+    episodes = read_episodes(str(tmp_path / "PPO.csv"))
+    assert [row.run for row in episodes] == ["0/0", "0/0"]  # the same run column in both calls
+    runs = group_runs(episodes)["PPO"]
+    assert len(runs) == 2 and all(len(records) == 1 for records in runs.values())
+    assert "PPO: 2 run(s)" in (tmp_path / "PPO.md").read_text()
 
 
 def test_scenario_sets():

@@ -72,6 +72,12 @@ class EpisodeRow:
     reset_seed: int
     record: EpisodeRecord
 
+    @property
+    def run_key(self) -> str:
+        """The run this episode belongs to: its (model, evaluation seed) pair. The ``run`` column numbers the models
+        of one evaluation call only, so two calls that append to one CSV can write the same ``run`` value."""
+        return f"{self.model}#{self.eval_seed}"
+
 
 def episode_row(
     record: EpisodeRecord,
@@ -194,7 +200,8 @@ def group_runs(
     episodes: Iterable[EpisodeRow], scenarios: Iterable[str] | None = None
 ) -> dict[str, dict[str, list[EpisodeRecord]]]:
     """
-    Records grouped by label, then by run, for :func:`~sb3_latent_safe.evaluation.metrics.summarise_seeds`.
+    Records grouped by label, then by run (:attr:`EpisodeRow.run_key`), for
+    :func:`~sb3_latent_safe.evaluation.metrics.summarise_seeds`.
 
     :param episodes: rows from :func:`read_episodes`
     :param scenarios: keep only these scenarios (all when None)
@@ -205,5 +212,5 @@ def group_runs(
     for row in episodes:
         if keep is not None and row.scenario not in keep:
             continue
-        grouped.setdefault(row.label, {}).setdefault(row.run, []).append(row.record)
+        grouped.setdefault(row.label, {}).setdefault(row.run_key, []).append(row.record)
     return grouped
