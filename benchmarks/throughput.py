@@ -9,7 +9,8 @@ It gathers what the other benchmarks measured, naming the source of every number
   ``learning_starts`` collect without updates, so the overall rate flatters them);
 - with ``--measure``: a fresh timing of every algorithm of ``--algos`` on ``--env-id`` with the learning-curve
   hyperparameters, ``--measure-steps`` env steps after a warm-up of ``--warmup`` steps (a few minutes per
-  algorithm on a 2-core CPU: run it when the machine is otherwise idle, the load average is printed beside).
+  algorithm on a 2-core CPU: run it when the machine is otherwise idle, the load average is printed beside);
+  without it, the "Fresh timing" section of an earlier report at ``--output`` is kept, with the command that made it.
 
 Usage::
 
@@ -175,6 +176,23 @@ def measure(args: Args) -> list[str]:
     return lines
 
 
+def earlier_fresh_timing(path: str) -> list[str]:
+    """The "Fresh timing" section of an earlier report at ``path`` (with the command that made it), or []: a report
+    rebuilt without ``--measure`` keeps the last measurement instead of dropping it."""
+    if not os.path.exists(path):
+        return []
+    with open(path) as file:
+        text = file.read()
+    if "\n## Fresh timing\n" not in text:
+        return []
+    section = text.split("\n## Fresh timing\n", 1)[1].split("\n## ", 1)[0].strip("\n").splitlines()
+    if section and section[0].startswith("Kept from"):  # kept already: its note names the measuring command
+        return section
+    made_by = re.search(r"^Command: `(.*?)`\.", text, re.MULTILINE)
+    note = f"Kept from an earlier report, made by `{made_by.group(1) if made_by else 'unknown'}`; `--measure` times afresh."
+    return [note, "", *section]
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     defaults = Args()
@@ -210,8 +228,9 @@ def main(argv: list[str] | None = None) -> None:
         "",
         *curves_section(args.curves, args.warmup),
     ]
-    if args.measure:
-        lines += ["", "## Fresh timing", "", *measure(args)]
+    fresh = measure(args) if args.measure else earlier_fresh_timing(args.output)
+    if fresh:
+        lines += ["", "## Fresh timing", "", *fresh]
     text = "\n".join(lines) + "\n"
     os.makedirs(os.path.dirname(os.path.abspath(args.output)), exist_ok=True)
     with open(args.output, "w") as file:
