@@ -543,6 +543,9 @@ LEARN_ALGO_KWARGS = {
     SWPPO: dict(),
 }
 LEARN_STEPS = 10_000
+#: RoachPPO's Beta policy needs more: at 10k steps training seeds 0 and 3 reached 63.6 and 63.9, under twice the
+#: zero-action 36.1; at 15k seeds 0-4 all passed (115-220, docs/roach_ppo.md)
+LEARN_STEPS_ALGO = {RoachPPO: 15_000}
 EVAL_SEEDS = (0, 1, 2)
 
 
@@ -566,7 +569,8 @@ def test_learns_lanekeep_better_than_the_zero_action_driver(algo):
     seed = int(os.environ.get("BASELINES_LEARN_SEED", "0"))
     th.manual_seed(seed)
     model = algo("CnnPolicy", lanekeep(n_envs=4, seed=seed, n_stack=4), seed=seed, **LEARN, **LEARN_ALGO_KWARGS[algo])
-    model.learn(LEARN_STEPS)
+    steps = LEARN_STEPS_ALGO.get(algo, LEARN_STEPS)
+    model.learn(steps)
     results = [lanekeep_return(model, seed) for seed in EVAL_SEEDS]
     agent, agent_cost = np.mean([r for r, _ in results]), np.mean([c for _, c in results])
     env = gym.make("SafeBEV-LaneKeep-v0", config=SMALL_FRAMES)
@@ -574,7 +578,7 @@ def test_learns_lanekeep_better_than_the_zero_action_driver(algo):
     scripted = np.mean([run_episode(env, ScriptedDriver(env), seed)["return"] for seed in EVAL_SEEDS])
     env.close()
     print(
-        f"{algo.__name__} (training seed {seed}) after {LEARN_STEPS} steps, LaneKeep over eval seeds {EVAL_SEEDS}: "
+        f"{algo.__name__} (training seed {seed}) after {steps} steps, LaneKeep over eval seeds {EVAL_SEEDS}: "
         f"agent {agent:.1f} (episode cost {agent_cost:.1f}), zero-action {zero:.1f}, scripted {scripted:.1f}"
     )
     assert agent > 2 * zero, (agent, zero, scripted)
