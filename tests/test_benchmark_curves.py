@@ -1,17 +1,10 @@
 """The learning-curve summary of ``benchmarks/learning_curves.py``: final value and steps to a target return."""
 
-import importlib.util
-import os
-import sys
-
 import numpy as np
 import pytest
+from benchmark_scripts import load
 
-_PATH = os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "learning_curves.py")
-_SPEC = importlib.util.spec_from_file_location("learning_curves", _PATH)
-learning_curves = importlib.util.module_from_spec(_SPEC)
-sys.modules["learning_curves"] = learning_curves  # dataclasses look their module up there
-_SPEC.loader.exec_module(learning_curves)
+learning_curves = load("learning_curves")
 
 
 def _curve(steps, returns):

@@ -1,14 +1,8 @@
 """``benchmarks/throughput.py`` rebuilt without ``--measure`` keeps the earlier fresh timing instead of dropping it."""
 
-import importlib.util
-import os
-import sys
+from benchmark_scripts import load
 
-_PATH = os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "throughput.py")
-_SPEC = importlib.util.spec_from_file_location("throughput", _PATH)
-throughput = importlib.util.module_from_spec(_SPEC)
-sys.modules["throughput"] = throughput  # dataclasses look their module up there
-_SPEC.loader.exec_module(throughput)
+throughput = load("throughput")
 
 REPORT = """# Throughput
 
