@@ -41,6 +41,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+import torch as th
 
 import sb3_latent_safe  # noqa: F401
 from sb3_latent_safe.algorithms import ALGORITHMS
@@ -81,6 +82,8 @@ class Args:
     """evaluation seeds"""
     reference_drivers: list[str] = field(default_factory=lambda: ["zero", "scripted"])
     """reference drivers evaluated with --evaluate beside the models (rows ZeroDriver, ScriptedDriver); 'none' for none"""
+    threads: int = 1
+    """torch CPU threads for --evaluate (1, like the evaluate CLI, so that several evaluations can share the cores)"""
 
 
 def evaluate_trained(args: Args) -> None:
@@ -198,6 +201,7 @@ def main(argv: list[str] | None = None) -> None:
     if unknown:
         parser.error(f"--reference-drivers: unknown {sorted(unknown)}; choose among {[*REFERENCE_DRIVERS, 'none']}")
     if args.evaluate:
+        th.set_num_threads(args.threads)
         evaluate_trained(args)
     paths = sorted({path for pattern in args.csv for path in glob.glob(pattern)})
     if not paths:
