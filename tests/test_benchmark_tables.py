@@ -3,6 +3,7 @@
 import csv
 import os
 
+import torch as th
 from benchmark_scripts import load
 
 from sb3_latent_safe.envs import TEST_MIX, TRAIN_MIX
@@ -16,6 +17,7 @@ def test_evaluate_with_more_episodes_extends_the_csv_without_rerunning_episodes(
     eval_dir, out = str(tmp_path / "eval"), str(tmp_path / "tables")
     argv = ["--evaluate", "--algos", "ppo", "--checkpoint-dir", str(tmp_path / "none"), "--eval-dir", eval_dir]
     argv += ["--out", out, "--reference-drivers", "zero", "--csv", os.path.join(eval_dir, "*.csv")]
+    argv += ["--threads", str(th.get_num_threads())]  # --evaluate sets torch's threads: leave the test session's as they are
     tables.main([*argv, "--episodes", "1"])
     test_csv = os.path.join(eval_dir, "zero_test.csv")
     first = read_episodes(test_csv)
