@@ -544,7 +544,7 @@ LEARN_ALGO_KWARGS = {
 }
 LEARN_STEPS = 10_000
 #: RoachPPO's Beta policy needs more: at 10k steps training seeds 0 and 3 reached 63.6 and 63.9, under twice the
-#: zero-action 36.1; at 15k seeds 0-4 all passed (115-220, docs/roach_ppo.md)
+#: zero-action 36.1; at 15k seeds 0-3 all passed (200.0-229.6, docs/roach_ppo.md)
 LEARN_STEPS_ALGO = {RoachPPO: 15_000}
 EVAL_SEEDS = (0, 1, 2)
 
