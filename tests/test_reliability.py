@@ -440,12 +440,16 @@ def test_close_after_learn_leaves_no_child_processes(vec_env_cls):
     assert all(not process.is_alive() for process in env.processes)
 
 
+# A non-interactive shell starts background children with SIGINT ignored, and Python then installs no
+# KeyboardInterrupt handler: the child restores it (SIG_DFL would kill it without a KeyboardInterrupt).
 _CTRL_C_SCRIPT = textwrap.dedent("""
+    import signal
     import sys
     import torch as th
     from stable_baselines3.common.callbacks import CheckpointCallback
     from reliability_envs import make_model, make_tick_vec_env
 
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     th.set_num_threads(1)
     model = make_model(sys.argv[1], make_tick_vec_env())
     print("learning", flush=True)
