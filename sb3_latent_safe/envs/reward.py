@@ -18,6 +18,24 @@ a slow car therefore loses the speed term, and the stall rule ends the episode.
 "Stopped for a reason": an obstacle or a red/yellow stop line is within ``stop_reason_distance`` metres ahead.
 On collision, red-light running, leaving the route (``d_lane > D_max``) and unexplained stalling, the step's
 reward is ``failure_reward`` (-1) and the episode terminates.
+
+Deviation from the paper: the route-completion term (``completion_bonus``, on by default; env config key
+``reward_completion_bonus``). Every per-step term is positive while the ego is centred and aligned (at most
+``w_speed + w_rotation`` per step, since ``R_position <= 0``), and the episode ends when the route is completed,
+so the paper's reward pays dawdling: a slower driver collects more steps of positive reward. Measured with the
+scripted driver at a fraction of its target speed (``python benchmarks/reward_incentive.py``, seeds 0-2, results in
+``benchmarks/results/reward_incentive.md``): on LaneKeep the paper's return is 255.1 at the usual target (route
+completed in 140 steps), 295.2 at 0.7 of it and 277.7 at 0.5 (time limit, route not completed); on 6 of the 9
+scenarios (Exit, Highway, LaneKeep, Merge, Racetrack, Roundabout) a slower driver earns more than the usual one.
+The fix: on the step that completes the route, add ``remaining_steps * (w_speed + w_rotation)``, where
+``remaining_steps`` is the number of steps left before the time limit (``duration * policy_frequency`` minus the
+steps taken). Finishing early is then worth what the remaining steps could at best have earned: every episode's
+return is ``N * (w_speed + w_rotation)`` (``N`` the steps of the time limit) minus each step's shortfall from that
+maximum, a step after a failure falling fully short, so the optimum is the route driven centred, aligned and at
+the desired speed. Measured the same way: on LaneKeep 375.1 at the usual target, 387.9 exactly at the desired
+speed, 302.5 at 0.7; no slower driver out-earns the usual one on any scenario.
+``info["reward_terms"]["completion"]`` carries the term (0 on every other step). ``completion_bonus=False``
+(``config={"reward_completion_bonus": False}``) gives the paper's pure form.
 """
 
 from __future__ import annotations
@@ -42,6 +60,8 @@ class RewardConfig:
     headway: float = 1.5  # [s] target time headway behind an obstacle
     stop_reason_distance: float = 10.0  # [m]
     failure_reward: float = -1.0
+    # Not in the paper: on the step that completes the route, add the remaining steps at the per-step maximum.
+    completion_bonus: bool = True
 
 
 def desired_speed(speed_limit: float, gap: float, config: RewardConfig) -> float:
@@ -52,6 +72,18 @@ def desired_speed(speed_limit: float, gap: float, config: RewardConfig) -> float
     return float(min(cruise, max(0.0, (gap - config.stop_distance) / config.headway)))
 
 
+def max_step_reward(config: RewardConfig) -> float:
+    """The largest per-step reward: speed and rotation terms at 1, position at 0 (lane centre), not stationary."""
+    return config.w_speed + config.w_rotation
+
+
+def completion_reward(remaining_steps: int, config: RewardConfig) -> float:
+    """Route-completion term (not in the paper): ``remaining_steps`` at the per-step maximum, or 0 when off."""
+    if not config.completion_bonus:
+        return 0.0
+    return float(max(0, remaining_steps) * max_step_reward(config))
+
+
 def driving_reward(
     speed_along: float,
     v_desired: float,
@@ -60,7 +92,7 @@ def driving_reward(
     stopped_for_reason: bool,
     config: RewardConfig,
 ) -> tuple[float, dict[str, float]]:
-    """Reward of one step and its terms (before any failure override)."""
+    """Reward of one step and its terms (before any failure override and the route-completion term)."""
     r_speed = 1.0 / (1.0 + config.speed_alpha * abs(speed_along - v_desired))
     r_position = -min(d_lane / config.d_max, 1.0)
     r_rotation = 1.0 / (1.0 + config.rotation_beta * abs(heading_error))
@@ -72,5 +104,5 @@ def driving_reward(
         + config.w_rotation * r_rotation
         - config.stationary_penalty * stationary
     )
-    terms = {"speed": r_speed, "position": r_position, "rotation": r_rotation, "stationary": stationary}
+    terms = {"speed": r_speed, "position": r_position, "rotation": r_rotation, "stationary": stationary, "completion": 0.0}
     return float(total), terms

@@ -19,6 +19,7 @@ plus ``reward_terms`` and ``speed``.
 from __future__ import annotations
 
 import difflib
+import math
 from dataclasses import fields
 from typing import Any
 
@@ -31,7 +32,7 @@ from highway_env.vehicle.objects import Landmark, Obstacle
 
 from sb3_latent_safe.envs.bev import ACTOR_OBSTACLE, ACTOR_PEDESTRIAN, ACTOR_VEHICLE, BEVConfig, BEVRasteriser, lanes_of
 from sb3_latent_safe.envs.costs import CostConfig, CostTracker, StepEvents
-from sb3_latent_safe.envs.reward import RewardConfig, desired_speed, driving_reward
+from sb3_latent_safe.envs.reward import RewardConfig, completion_reward, desired_speed, driving_reward
 from sb3_latent_safe.envs.route import Route, RouteState, plan_route
 from sb3_latent_safe.envs.traffic_control import LIGHT_RED, Crosswalk, SignalController, TrafficLight
 
@@ -139,6 +140,8 @@ class SafeDrivingMixin:
                 f"config['simulation_frequency'] ({c['simulation_frequency']}) must be a multiple of "
                 f"config['policy_frequency'] ({c['policy_frequency']})"
             )
+        if not isinstance(c["reward_completion_bonus"], (bool, np.bool_)):
+            raise ValueError(f"config['reward_completion_bonus'] must be True or False, got {c['reward_completion_bonus']!r}")
         low, high = c["acceleration_range"]
         if not (np.isfinite(low) and np.isfinite(high) and low < 0 < high):
             raise ValueError(f"config['acceleration_range'] must be (negative, positive), got {c['acceleration_range']!r}")
@@ -279,7 +282,7 @@ class SafeDrivingMixin:
             "cost_components": components,
             "infractions": infractions,
             "reward": 0.0,
-            "reward_terms": {"speed": 0.0, "position": 0.0, "rotation": 0.0, "stationary": 0.0},
+            "reward_terms": {"speed": 0.0, "position": 0.0, "rotation": 0.0, "stationary": 0.0, "completion": 0.0},
             "termination_reason": None,
             "distance": 0.0,
             "off_road_distance": 0.0,
@@ -338,6 +341,9 @@ class SafeDrivingMixin:
             reason = "route_completed"
         if reason is not None and reason != "route_completed":
             reward = rc.failure_reward
+        elif reason == "route_completed":
+            terms["completion"] = completion_reward(self._remaining_steps(), rc)
+            reward += terms["completion"]
         return {
             "cost": cost,
             "cost_components": components,
@@ -350,6 +356,12 @@ class SafeDrivingMixin:
             "must_stop": bool(stopped_for_reason),
             "desired_speed": v_desired,
         }
+
+    def _remaining_steps(self) -> int:
+        """Steps left before the time limit truncates the episode (``self.time`` already counts this step)."""
+        frequency = self.config["policy_frequency"]
+        limit = math.ceil(self.config["duration"] * frequency - 1e-6)  # the step at which time >= duration
+        return max(0, limit - int(round(self.time * frequency)))
 
     # ----------------------------------------------------------------------------------------------------
     # Measurements

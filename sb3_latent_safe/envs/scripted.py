@@ -19,13 +19,23 @@ class ScriptedDriver:
     :param env: a SafeBEV env (wrapped or not)
     :param lookahead_time: pure-pursuit look-ahead [s] (at least ``min_lookahead`` metres)
     :param speed_margin: drive this much below the desired speed [m/s]
+    :param speed_factor: then scale the target speed by this factor: the target is
+        ``speed_factor * max(0, desired_speed - speed_margin)`` (below 1: a slower driver, above 1: a faster one)
     """
 
-    def __init__(self, env, lookahead_time: float = 0.6, min_lookahead: float = 5.0, speed_margin: float = 0.5) -> None:
+    def __init__(
+        self,
+        env,
+        lookahead_time: float = 0.6,
+        min_lookahead: float = 5.0,
+        speed_margin: float = 0.5,
+        speed_factor: float = 1.0,
+    ) -> None:
         self.env = env
         self.lookahead_time = lookahead_time
         self.min_lookahead = min_lookahead
         self.speed_margin = speed_margin
+        self.speed_factor = speed_factor
 
     def __call__(self, obs: np.ndarray | None = None) -> np.ndarray:
         env = self.env.unwrapped
@@ -67,7 +77,7 @@ class ScriptedDriver:
 
         gap, _ = env._gap_ahead(state)
         limit = state.lane.speed_limit or 20.0
-        v_target = max(0.0, desired_speed(limit, gap, env._reward_config) - self.speed_margin)
+        v_target = self.speed_factor * max(0.0, desired_speed(limit, gap, env._reward_config) - self.speed_margin)
         if (np.isfinite(gap) and gap < env._reward_config.stop_distance + 1.0) or self._conflict_ahead(env):
             v_target = 0.0
         low, high = env.config["acceleration_range"]
