@@ -92,6 +92,10 @@ def drivers_report(args: Args) -> None:
         writer.writerows(rows)
     with open(os.path.join(args.out, "learnability_drivers.md"), "w") as handle:
         handle.write(f"Command: `python benchmarks/learnability.py --drivers --episodes {args.episodes}`\n\n")
+        handle.write(
+            "Reward: the environments' default, with the route-completion term (`reward_completion_bonus=True`, "
+            "see `sb3_latent_safe/envs/reward.py`; the paper's pure form is `reward_completion_bonus=False`).\n\n"
+        )
         handle.write("| scenario | driver | length | return | cost | route completion % | completed | endings |\n")
         handle.write("|---|---|---|---|---|---|---|---|\n")
         for r in rows:
