@@ -1,7 +1,9 @@
 """SequenceReplayBuffer: row convention, chunk sampling, memory checks, save/load and bad input."""
 
 import io
+import os
 import tracemalloc
+import zipfile
 
 import numpy as np
 import pytest
@@ -10,6 +12,7 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import DummyVecEnv, VecTransposeImage
 
 from sb3_latent_safe.common.buffers import SequenceReplayBuffer
+from sb3_latent_safe.common.persistence import CorruptCheckpointError
 from sb3_latent_safe.common.type_aliases import SequenceBatch
 from sb3_latent_safe.common.world_model.synthetic import SyntheticBEVEnv
 
@@ -199,6 +202,82 @@ def test_save_load_exact_round_trip(tmp_path, fill):
     buffer.save(stream)
     stream.seek(0)
     np.testing.assert_array_equal(SequenceReplayBuffer.load(stream).observations, buffer.observations)
+
+
+def saved_buffer_bytes(tmp_path) -> bytes:
+    buffer = make_buffer(buffer_size=20)
+    for t in range(25):
+        add_counted_step(buffer, t, is_first=t % 9 == 0)
+    buffer.save(tmp_path / "saved.npz")
+    return (tmp_path / "saved.npz").read_bytes()
+
+
+def damaged_buffers(good: bytes) -> dict[str, bytes]:
+    """Copies of a saved buffer damaged as a copy or a disk damages them, and files that are not buffers at all."""
+    copies = {f"truncated to {fraction:.0%}": good[: int(len(good) * fraction)] for fraction in (0.0, 0.1, 0.5, 0.99)}
+    copies["last byte cut"] = good[:-1]
+    copies["random bytes"] = np.random.default_rng(0).integers(0, 256, len(good), dtype=np.uint8).tobytes()
+    with zipfile.ZipFile(io.BytesIO(good)) as archive:
+        info = archive.getinfo("observations.npy")  # stored (np.savez does not compress): its data starts after the header
+    local_header = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra)
+    flipped = bytearray(good)
+    flipped[local_header + info.compress_size // 2] ^= 0xFF
+    copies["byte flipped in observations.npy"] = bytes(flipped)
+    stream = io.BytesIO()
+    np.save(stream, np.zeros(3))
+    copies["a .npy array"] = stream.getvalue()
+    version = io.BytesIO()
+    np.save(version, np.array(1))
+    stream = io.BytesIO()
+    with zipfile.ZipFile(stream, "w") as archive:  # a valid zip with the version but without the arrays
+        archive.writestr("version.npy", version.getvalue())
+    copies["members missing"] = stream.getvalue()
+    return copies
+
+
+def test_truncated_or_corrupt_file_raises_corrupt_checkpoint_error_and_is_left_as_it_was(tmp_path):
+    good = saved_buffer_bytes(tmp_path)
+    copies = damaged_buffers(good)
+    for label, content in copies.items():
+        path = tmp_path / "damaged.npz"
+        path.write_bytes(content)
+        os.utime(path, ns=(1_000_000_000, 1_000_000_000))
+        with pytest.raises(CorruptCheckpointError) as info:
+            SequenceReplayBuffer.load(path, device="cpu")
+        message = str(info.value)
+        assert isinstance(info.value, ValueError), label  # as LatentSWPPO.load's error for a damaged model
+        assert str(path) in message and "truncated or corrupt" in message, (label, message)
+        assert "Load a good copy" in message and "without it" in message, (label, message)  # what to do
+        assert path.read_bytes() == content and path.stat().st_mtime_ns == 1_000_000_000, label  # only read
+        # the same from a file object
+        with pytest.raises(CorruptCheckpointError, match=r"replay buffer \(file object\) is truncated or corrupt"):
+            SequenceReplayBuffer.load(io.BytesIO(content), device="cpu")
+    assert SequenceReplayBuffer.load(tmp_path / "saved.npz", device="cpu").size() == 40  # the good file still loads
+
+
+def test_another_format_version_is_a_plain_value_error(tmp_path):
+    good = saved_buffer_bytes(tmp_path)
+    with np.load(io.BytesIO(good)) as data:
+        fields = {name: data[name] for name in data.files}
+    fields["version"] = np.array(99)
+    np.savez(tmp_path / "future.npz", **fields)
+    with pytest.raises(ValueError, match="save format version 99, expected 1") as info:
+        SequenceReplayBuffer.load(tmp_path / "future.npz")
+    assert not isinstance(info.value, CorruptCheckpointError)
+
+
+def test_a_failed_save_leaves_the_previous_file_whole(tmp_path, monkeypatch):
+    good = saved_buffer_bytes(tmp_path)
+
+    def savez_then_fail(file, **fields):
+        file.write(b"PK\x03\x04 half a buffer")
+        raise OSError("No space left on device")
+
+    monkeypatch.setattr(np, "savez", savez_then_fail)
+    with pytest.raises(OSError, match="No space left"):
+        make_buffer().save(tmp_path / "saved.npz")
+    assert (tmp_path / "saved.npz").read_bytes() == good
+    assert [p.name for p in tmp_path.iterdir()] == ["saved.npz"]  # no temporary file left
 
 
 def test_full_buffer_does_not_grow_memory():

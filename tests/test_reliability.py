@@ -193,6 +193,26 @@ def test_truncated_or_corrupt_file_raises_a_clear_error(tmp_path, name):
         assert isinstance(info.value, ValueError)
 
 
+@pytest.mark.parametrize("name", LATENT)
+def test_damaged_replay_buffer_raises_corrupt_checkpoint_error_and_keeps_the_model_buffer(tmp_path, name):
+    model = trained(name, steps=16)
+    path = tmp_path / "replay_buffer.npz"
+    model.save_replay_buffer(path)
+    good = path.read_bytes()
+    buffer = model.replay_buffer
+    damaged = {"truncated": good[: len(good) // 2], "random bytes": np.random.default_rng(0).bytes(len(good))}
+    for label, content in damaged.items():
+        bad = tmp_path / "damaged.npz"
+        bad.write_bytes(content)
+        with pytest.raises(CorruptCheckpointError, match="truncated or corrupt") as info:
+            model.load_replay_buffer(bad)
+        assert str(bad) in str(info.value) and "Load a good copy" in str(info.value), label
+        assert bad.read_bytes() == content, label  # a failed load writes nothing
+        assert model.replay_buffer is buffer, label  # and the model keeps the buffer it had
+    model.load_replay_buffer(path)
+    assert path.read_bytes() == good and model.replay_buffer.size() == buffer.size()
+
+
 @pytest.mark.parametrize("name", ALGO_NAMES)
 def test_mismatched_spaces_raise_value_error_naming_both(tmp_path, name):
     model = trained(name, steps=16)

@@ -21,6 +21,8 @@ never joins the newest row to the oldest.
 
 import os
 import warnings
+import zipfile
+import zlib
 from typing import IO, Any
 
 import numpy as np
@@ -28,6 +30,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.utils import get_device
 
+from sb3_latent_safe.common.persistence import CorruptCheckpointError, atomic_write
 from sb3_latent_safe.common.type_aliases import SequenceBatch
 
 try:  # SB3 does not need psutil; fall back to /proc/meminfo without it
@@ -38,6 +41,11 @@ except ImportError:  # pragma: no cover - depends on the machine
 __all__ = ["SequenceReplayBuffer", "available_memory_bytes"]
 
 _SAVE_FORMAT_VERSION = 1
+#: the members of a saved buffer beside the ``_ARRAYS`` (``np.savez`` stores each as ``<name>.npy``)
+_SAVE_HEADER = ("version", "buffer_size", "n_envs", "obs_low", "obs_high", "action_low", "action_high", "action_dtype")
+# what numpy and zipfile raise on a damaged .npz: a bad zip or CRC, a cut deflate stream, a short or garbled .npy
+# header ("cannot reshape", "header does not contain ..."), pickled bytes where an array should be
+_NPZ_DAMAGE_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, ValueError, KeyError, UnicodeDecodeError)
 
 
 def available_memory_bytes() -> int | None:
@@ -323,7 +331,8 @@ class SequenceReplayBuffer:
         """
         Write the buffer to an uncompressed ``.npz`` file (exact round-trip with :meth:`load`).
 
-        :param path: file path (written as given, no suffix added) or binary file object
+        :param path: file path (written as given, no suffix added, atomically: a temporary file in the same folder,
+            then ``os.replace``, so a save that fails leaves the previous file whole) or binary file object
         """
         obs_space, act_space = self.observation_space, self.action_space
         fields = {name: getattr(self, name) for name in self._ARRAYS}
@@ -338,7 +347,7 @@ class SequenceReplayBuffer:
             "action_dtype": np.array(str(act_space.dtype)),
         }
         if isinstance(path, (str, os.PathLike)):
-            with open(path, "wb") as file:
+            with atomic_write(path) as file:
                 np.savez(file, **fields)
         else:
             np.savez(path, **fields)
@@ -346,25 +355,78 @@ class SequenceReplayBuffer:
     @classmethod
     def load(cls, path: str | os.PathLike | IO[bytes], device: th.device | str = "auto") -> "SequenceReplayBuffer":
         """
-        Read a buffer written by :meth:`save`.
+        Read a buffer written by :meth:`save`. The file is only read, never written.
 
         :param path: file path or binary file object
         :param device: device of the sampled tensors
         :return: the buffer
+        :raise CorruptCheckpointError: (a ``ValueError``, as ``LatentSWPPO.load`` raises for a damaged model) the file
+            is truncated, corrupt or not a saved buffer; the message names it
+        :raise ValueError: the file was saved in another format version
         """
-        with np.load(path, allow_pickle=False) as data:
-            version = int(data["version"])
-            if version != _SAVE_FORMAT_VERSION:
-                raise ValueError(
-                    f"{path}: SequenceReplayBuffer save format version {version}, expected {_SAVE_FORMAT_VERSION}"
-                )
-            buffer = cls(
-                int(data["buffer_size"]),
-                spaces.Box(data["obs_low"], data["obs_high"], dtype=np.uint8),
-                spaces.Box(data["action_low"], data["action_high"], dtype=np.dtype(str(data["action_dtype"]))),
-                device=device,
-                n_envs=int(data["n_envs"]),
-            )
-            for name in cls._ARRAYS:
-                getattr(buffer, name)[...] = data[name]
+        where = f"replay buffer {os.fspath(path)!r}" if isinstance(path, (str, os.PathLike)) else "replay buffer (file object)"
+        _check_buffer_zip(path, where)
+        buffer, version_error = None, None
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                missing = [name for name in (*_SAVE_HEADER, *cls._ARRAYS) if name not in data.files]
+                if "version" in missing:
+                    raise _corrupt_buffer(where, f"no 'version' member (members: {data.files}): not a saved buffer")
+                version = int(data["version"])
+                if version != _SAVE_FORMAT_VERSION:
+                    version_error = ValueError(
+                        f"{where}: SequenceReplayBuffer save format version {version}, expected {_SAVE_FORMAT_VERSION}; "
+                        "load it with the sb3_latent_safe version that saved it"
+                    )
+                elif missing:
+                    raise _corrupt_buffer(where, f"members {missing} are missing")
+                else:
+                    buffer = cls(
+                        int(data["buffer_size"]),
+                        spaces.Box(data["obs_low"], data["obs_high"], dtype=np.uint8),
+                        spaces.Box(data["action_low"], data["action_high"], dtype=np.dtype(str(data["action_dtype"]))),
+                        device=device,
+                        n_envs=int(data["n_envs"]),
+                    )
+                    for name in cls._ARRAYS:  # one at a time: a second copy of every frame would double peak memory
+                        array, target = data[name], getattr(buffer, name)
+                        if array.shape != target.shape:
+                            reason = f"member {name!r} has shape {array.shape}, the header says {target.shape}"
+                            raise _corrupt_buffer(where, reason)
+                        target[...] = array
+        except CorruptCheckpointError:
+            raise
+        except _NPZ_DAMAGE_ERRORS as error:
+            raise _corrupt_buffer(where, f"{type(error).__name__}: {error}") from error
+        if version_error is not None:
+            raise version_error
+        assert buffer is not None
         return buffer
+
+
+def _corrupt_buffer(where: str, reason: str) -> CorruptCheckpointError:
+    return CorruptCheckpointError(
+        f"{where} is truncated or corrupt ({reason}); it cannot be loaded (the file was only read, not changed). "
+        "Load a good copy (save_replay_buffer writes a temporary file and renames it, so a save that failed part-way "
+        "left the previous file whole: this one was damaged afterwards, or was not written by save_replay_buffer), or "
+        "go on without it: a model loaded without load_replay_buffer starts with an empty replay buffer and refills "
+        "it, seed phase first."
+    )
+
+
+def _check_buffer_zip(path: str | os.PathLike | IO[bytes], where: str) -> None:
+    """The file is a readable zip whose every member passes its CRC-32 check (a file object's position is kept)."""
+    start = None if isinstance(path, (str, os.PathLike)) else path.tell()
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad_member = archive.testzip()  # reads every member and checks its CRC-32
+        if bad_member is not None:
+            raise _corrupt_buffer(where, f"member {bad_member!r} fails its CRC-32 check")
+    except (zipfile.BadZipFile, zlib.error, EOFError) as error:
+        reason = f"{type(error).__name__}: {error}"
+        if str(error) == "File is not a zip file":
+            reason += ": the zip directory that ends every .npz is not there, so the file was cut short or is no .npz"
+        raise _corrupt_buffer(where, reason) from error
+    finally:
+        if start is not None:
+            path.seek(start)  # type: ignore[union-attr]
