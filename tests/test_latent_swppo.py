@@ -16,10 +16,15 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 import sb3_latent_safe  # noqa: F401  (registers the ids)
 from sb3_latent_safe import LatentPPO, LatentSWPPO
 from sb3_latent_safe.common.barrier import BARRIER_TERMS, BarrierNetwork, barrier_loss
+from sb3_latent_safe.common.distributions import location
 from sb3_latent_safe.common.imagination_buffer import ImaginationBuffer, ImaginationBufferSamples
 from sb3_latent_safe.common.monitor import make_cost_vec_env
 from sb3_latent_safe.common.world_model import LOSS_TERMS, RSSMState
 from sb3_latent_safe.latent_swppo import BEVPolicy
+from sb3_latent_safe.latent_swppo.imagination import Imagined, discounted_outcomes
+
+#: the action distributions of BEVPolicy; the barrier's gradient tests run for each
+ACTION_DISTS = ("clipped_gaussian", "bounded_normal", "beta")
 
 #: tiny networks and batches: a learn() of a few hundred steps takes seconds on one core
 TINY_WM = dict(
@@ -258,8 +263,9 @@ def test_bounded_mean_stays_inside_the_action_bounds_with_a_gradient(tmp_path):
     bounded.save(tmp_path / "bounded.zip")
     loaded = LatentSWPPO.load(tmp_path / "bounded.zip", device="cpu")
     assert loaded.policy.bounded_mean is True and (_mean_actions(loaded, 50.0) <= high).all()
-    # the default is SB3's unbounded mean
-    unbounded = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **TINY)
+    # the clipped Gaussian's default is SB3's unbounded mean
+    clipped = dict(net_arch=[32], action_dist="clipped_gaussian")
+    unbounded = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **{**TINY, "policy_kwargs": clipped})
     assert unbounded.policy.bounded_mean is False and (_mean_actions(unbounded, 50.0) > 40).all()
 
 
@@ -330,8 +336,9 @@ def test_imagination_rows_follow_the_timing_diagram(trained_lanekeep):
         th.testing.assert_close(th.as_tensor(buf.continuation[:-1]), cont[1:], rtol=1e-5, atol=1e-5)
         # weights: z_k is still inside the episode, the product of the continuations of z_0 .. z_k
         th.testing.assert_close(th.as_tensor(buf.weights), th.cumprod(cont, 0), rtol=1e-5, atol=1e-5)
-        # log-probs and values are the current policy's on those rows
-        values = model.policy.predict_values(obs.flatten(0, 1)).reshape(horizon, n_starts)
+        # log-probs are the current policy's on those rows, values the slow critic's (DreamerV2's target critic)
+        assert model.policy.slow_critic is not None
+        values = model.policy.predict_slow_values(obs.flatten(0, 1)).reshape(horizon, n_starts)
         th.testing.assert_close(th.as_tensor(buf.values), values, rtol=1e-5, atol=1e-5)
         log_prob = model.policy.get_distribution(obs.flatten(0, 1)).log_prob(th.as_tensor(buf.actions).flatten(0, 1))
         th.testing.assert_close(th.as_tensor(buf.log_probs), log_prob.reshape(horizon, n_starts), rtol=1e-4, atol=1e-4)
@@ -358,11 +365,16 @@ def test_return_gap_compares_the_same_steps():
         for k in range(horizon):
             if t + k + 1 < length:
                 imagined[t, k] = rewards[0, t + k + 1]
-    gap = model._return_gap(imagined, th.ones(length, horizon), batch)
+    def outcomes(imagined_rewards: th.Tensor) -> dict[str, float]:
+        ones = th.ones(length, horizon)
+        rollout = Imagined(*(th.zeros(1),) * 4, imagined_rewards, imagined_rewards * 0, ones, ones, *(th.zeros(1),) * 3)
+        return discounted_outcomes(rollout, batch, model.gamma)
+
+    gap = outcomes(imagined)
     assert gap["return_gap"] == pytest.approx(0.0)
     # real returns, cut where row 3 starts another episode: t=0: 1 + 0.5 * 2, t=1: 2, t=3: 4; t=2 and t=4 have no step
     assert gap["real_return"] == pytest.approx((2.0 + 2.0 + 4.0) / 3)
-    optimistic = model._return_gap(imagined + 1.0, th.ones(length, horizon), batch)
+    optimistic = outcomes(imagined + 1.0)
     # +1 on each counted step: t=0 counts 2 steps (1 + 0.5), t=1 and t=3 one step each
     assert optimistic["return_gap"] == pytest.approx((1.5 + 1.0 + 1.0) / 3)
 
@@ -419,9 +431,11 @@ def _imagined_features(model, n: int = 64) -> th.Tensor:
     return model.policy.world_model.features(RSSMState(belief, stoch, th.ones_like(stoch), stoch))
 
 
+@pytest.mark.parametrize("action_dist", ACTION_DISTS)
 @pytest.mark.parametrize("algo, reaches_actor", [(LatentSWPPO, True), (LatentPPO, False)])
-def test_barrier_gradient_reaches_the_actor_only_in_latent_swppo(algo, reaches_actor):
-    model = algo("BEVPolicy", lanekeep(), seed=0, **TINY)
+def test_barrier_gradient_reaches_the_actor_only_in_latent_swppo(algo, reaches_actor, action_dist):
+    policy_kwargs = dict(net_arch=[32], action_dist=action_dist)
+    model = algo("BEVPolicy", lanekeep(), seed=0, **{**TINY, "policy_kwargs": policy_kwargs})
     features = _imagined_features(model)
     loss = model._barrier_loss(features)
     assert loss.terms["derivative"] > 0  # the term that carries the actor's gradient is active
@@ -430,9 +444,14 @@ def test_barrier_gradient_reaches_the_actor_only_in_latent_swppo(algo, reaches_a
     actor_norm = sum(float(g.norm()) for g in grads if g is not None)
     if reaches_actor:
         assert actor_norm > 1e-6
-        # through the action: the mean and log-std of the policy both get a gradient
         named = dict(zip([id(p) for p in actor], grads, strict=True))
-        assert named[id(model.policy.log_std)] is not None and float(named[id(model.policy.log_std)].norm()) > 0
+        if action_dist == "clipped_gaussian":
+            # through the action: the mean and log-std of the policy both get a gradient
+            assert named[id(model.policy.log_std)] is not None and float(named[id(model.policy.log_std)].norm()) > 0
+        else:
+            # both halves of the head (location and spread, or alpha and beta) get a gradient
+            head = named[id(model.policy.action_net.weight)]
+            assert head is not None and (head.norm(dim=1) > 0).all(), head
     else:
         assert actor_norm == 0.0
     # the barrier itself always learns from L_b
@@ -483,9 +502,12 @@ class _LineWorld:
         return th.sigmoid(20.0 * (features[..., self.belief_size] - 0.5))
 
 
-def _train_on_line_world(algo, steps: int = 300):
+def _train_on_line_world(algo, steps: int = 300, action_dist: str = "bounded_normal"):
     th.manual_seed(0)
-    model = algo("BEVPolicy", lanekeep(), seed=0, learning_rate=3e-3, **TINY)
+    policy_kwargs = dict(net_arch=[32], action_dist=action_dist)
+    # no entropy bonus: with a state-dependent std it would move the shared trunk, and so the location, too
+    tiny = {**TINY, "policy_kwargs": policy_kwargs, "ent_coef": 0.0}
+    model = algo("BEVPolicy", lanekeep(), seed=0, learning_rate=3e-3, **tiny)
     line = _LineWorld(model)
     model.policy.world_model.rssm.img_step = line.img_step  # instance attributes shadow the methods
     model.policy.world_model.cost_probability = line.cost_probability
@@ -499,7 +521,7 @@ def _train_on_line_world(algo, steps: int = 300):
 
     def mean_action(features: th.Tensor) -> float:
         with th.no_grad():
-            return float(model.policy.get_distribution(features).distribution.mean[:, 0].mean())
+            return float(location(model.policy.get_distribution(features))[:, 0].mean())
 
     probe = states()
     start = mean_action(probe)
@@ -518,12 +540,13 @@ def line_world_swppo():
     return _train_on_line_world(LatentSWPPO)
 
 
-def test_barrier_moves_the_action_away_from_the_unsafe_region(line_world_swppo):
-    model, _, start, end, _ = line_world_swppo
+@pytest.mark.parametrize("action_dist", ACTION_DISTS)
+def test_barrier_moves_the_action_away_from_the_unsafe_region(action_dist):
+    model, _, start, end, _ = _train_on_line_world(LatentSWPPO, action_dist=action_dist)
     assert abs(start) < 0.05
     assert end < start - 0.3  # the actor learnt to push x down, away from x > 0.5
-    _, _, start_ppo, end_ppo, _ = _train_on_line_world(LatentPPO)
-    assert end_ppo == pytest.approx(start_ppo, abs=1e-6)  # without the barrier the actor's mean does not move
+    _, _, start_ppo, end_ppo, _ = _train_on_line_world(LatentPPO, action_dist=action_dist)
+    assert end_ppo == pytest.approx(start_ppo, abs=1e-6)  # without the barrier the actor's location does not move
 
 
 def test_trained_barrier_separates_safe_and_unsafe_states(line_world_swppo):

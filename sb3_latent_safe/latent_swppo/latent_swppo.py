@@ -3,14 +3,22 @@ Latent SW-PPO (paper Algorithm 1): PPO in the latent space of a world model, wit
 
 One iteration of ``learn()`` (DESIGN section 5):
 
-1. :meth:`LatentSWPPO.collect_rollouts`: ``n_steps`` real steps per env from the filtered latent state, with
-   exploration noise (uniform random actions during the seed phase), into the sequence replay buffer
-   ``replay_buffer``;
-2. :meth:`LatentSWPPO.train`, ``collect_interval`` (C) times: sample ``sequence_batch_size`` (B) chunks of
-   ``chunk_length`` (L) steps, one world-model step on Eq. 5 (:meth:`_train_world_model`), imagine
-   ``imagination_horizon`` (H) steps from every posterior state into the :class:`ImaginationBuffer`
-   (:meth:`_imagine`), then ``n_epochs`` of PPO minibatches on ``_policy_loss`` (Eq. 10, 13, 14) +
+1. :meth:`LatentSWPPO.collect_rollouts`: ``n_steps`` real steps per env from the filtered latent state, sampled
+   from the policy (plus ``exploration_noise``; uniform random actions during the seed phase), into the sequence
+   replay buffer ``replay_buffer``;
+2. :meth:`LatentSWPPO.train`: first the on-policy model error (the world model's imagined return and cost from
+   the start states of the rollout just collected, against the real ones); then ``collect_interval`` (C) times:
+   sample ``sequence_batch_size`` (B) chunks of ``chunk_length`` (L) steps, one world-model step on Eq. 5
+   (:meth:`_train_world_model`); after every ``policy_update_interval``-th world-model step, imagine
+   ``imagination_horizon`` (H) steps afresh from every posterior state of that batch into the
+   :class:`ImaginationBuffer` (:meth:`_imagine`, see :mod:`.imagination`), scale the advantages
+   (``advantage_scale``), then ``n_epochs`` of PPO minibatches on ``_policy_loss`` (Eq. 10, 13, 14) +
    ``barrier_coef * _barrier_loss`` (Eq. 9, 12).
+
+The actor's learning per env step is ``collect_interval / policy_update_interval * n_epochs * ceil(B * L * H /
+batch_size) / n_steps`` actor steps times the learning rate. With one epoch and one minibatch (``batch_size = B *
+L * H``) every actor step sees fresh imagination, the PPO ratio is 1 and clipping never acts: the update is a
+plain policy gradient on imagined advantages, as in the Dreamer agents.
 
 ``LatentPPO`` is the paper's ablation without the barrier: the barrier network is still trained, as a probe whose
 ``safety/`` logs compare with LatentSWPPO's, but its gradient never reaches the actor.
@@ -49,7 +57,17 @@ from sb3_latent_safe.common.persistence import PersistenceMixin, atomic_write
 from sb3_latent_safe.common.type_aliases import SequenceBatch
 from sb3_latent_safe.common.validation import InputCheckMixin
 from sb3_latent_safe.common.world_model import RSSMState, WorldModelConfig
+from sb3_latent_safe.latent_swppo.imagination import (
+    Imagined,
+    action_statistics,
+    discounted_outcomes,
+    imagine,
+    newest_rollout,
+)
 from sb3_latent_safe.latent_swppo.policies import BEVPolicy
+
+#: ``advantage_scale`` values: DreamerV3's percentile return scale, SB3's per-minibatch normalisation, none
+ADVANTAGE_SCALES = ("percentile", "minibatch", "none")
 
 __all__ = ["LatentPPO", "LatentSWPPO"]
 
@@ -97,7 +115,12 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
     :param gae_lambda: GAE lambda (Eq. 14 with lambda)
     :param clip_range: PPO clipping (Eq. 10), a float or a schedule
     :param clip_range_vf: value clipping, ``None`` for none
-    :param normalize_advantage: normalise the advantages per minibatch
+    :param normalize_advantage: the older spelling of ``advantage_scale``: True is ``"minibatch"``, False ``"none"``;
+        None (default): given by ``advantage_scale`` (an error if both are given and disagree)
+    :param advantage_scale: how the imagined advantages are scaled before the PPO loss: ``"percentile"``
+        (default; DreamerV3) divides them by ``max(1, S)``, ``S`` an EMA (rate ``RETURN_SCALE_RATE``) of the 5th to
+        95th percentile range of the lambda-returns of each imagination (small returns are never scaled up; the
+        EMA is saved with the model); ``"minibatch"`` normalises them per minibatch (SB3's PPO); ``"none"``
     :param ent_coef: entropy bonus coefficient
     :param vf_coef: value loss coefficient (Eq. 13)
     :param max_grad_norm: gradient-norm clip of the actor-critic and barrier updates
@@ -119,7 +142,12 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
     :param seed_steps: uniform random actions until the replay buffer holds this many steps (Algorithm 1's seed data)
     :param seed_episodes: ... and until this many episodes have finished
     :param exploration_noise: std of the Gaussian noise added to the sampled action in the real env (after the
-        seed phase), clipped to the action bounds; 0 disables it
+        seed phase), clipped to the action bounds; 0 disables it; None (default): 0.1 for the clipped Gaussian, 0 for
+        the bounded distributions (their own std explores)
+    :param policy_update_interval: world-model updates per imagination and actor-critic update (1: after each)
+    :param slow_critic_rate: the imagined values (GAE baselines and bootstrap) come from a slow copy of the critic,
+        moved towards the critic by this fraction after every actor-critic step (DreamerV2's target critic, as an
+        EMA); None: the online critic (checkpoints from before the option)
     :param buffer_size: real steps kept in the replay buffer, over all envs (SB3's convention)
     :param world_model_kwargs: ``preset`` (``"default"``, ``"paper"``) and overrides of
         :class:`~sb3_latent_safe.common.world_model.WorldModelConfig` (sizes, loss scales, ``learning_rate``)
@@ -134,6 +162,8 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"BEVPolicy": BEVPolicy}
     #: whether ``L_b`` reaches the actor; LatentPPO sets it to False
     barrier_to_actor: ClassVar[bool] = True
+    #: EMA rate of the percentile return scale (DreamerV3: 0.01)
+    RETURN_SCALE_RATE: ClassVar[float] = 0.01
 
     policy: BEVPolicy
     replay_buffer: SequenceReplayBuffer
@@ -151,7 +181,7 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
         gae_lambda: float = 0.95,
         clip_range: float | Schedule = 0.2,
         clip_range_vf: None | float | Schedule = None,
-        normalize_advantage: bool = True,
+        normalize_advantage: bool | None = None,
         ent_coef: float = 1e-3,
         vf_coef: float = 0.5,
         max_grad_norm: float = 0.5,
@@ -173,9 +203,12 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
         chunk_length: int = 32,
         seed_steps: int = 1000,
         seed_episodes: int = 5,
-        exploration_noise: float = 0.1,
+        exploration_noise: float | None = None,
         buffer_size: int = 100_000,
         world_model_kwargs: dict[str, Any] | None = None,
+        advantage_scale: str | None = None,
+        policy_update_interval: int = 1,
+        slow_critic_rate: float | None = 0.02,
         # Algorithm 1: barrier (Eq. 9, 12)
         barrier_coef: float = 1.0,
         eta: float = 0.1,
@@ -230,8 +263,23 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
         self.alpha = alpha
         self.unsafe_threshold = unsafe_threshold
         self.barrier_kwargs = dict(barrier_kwargs or {})
+        self.advantage_scale = advantage_scale
+        self.policy_update_interval = policy_update_interval
+        self.slow_critic_rate = slow_critic_rate
+        if _init_setup_model:
+            # A new model gets the bounded distribution and the slow critic unless told otherwise. SB3's load() passes
+            # False and restores the saved policy_kwargs: a checkpoint from before these options has neither key, and
+            # BEVPolicy's own defaults (clipped Gaussian, no slow critic) rebuild it as it was.
+            if "action_dist" not in self.policy_kwargs and "bounded_mean" not in self.policy_kwargs:
+                self.policy_kwargs["action_dist"] = "bounded_normal"
+            self.policy_kwargs.setdefault("slow_critic", slow_critic_rate is not None)
         # Finished episodes since the replay buffer started (for seed_episodes) and the per-env filter state
         self._finished_episodes = 0
+        # DreamerV3's return scale: EMAs of the 5th and 95th percentiles of the imagined lambda-returns
+        self._return_percentiles = (0.0, 0.0)
+        self._n_world_model_updates = 0
+        #: every value the last train() logged (means over its updates), for callbacks and benchmark scripts
+        self.train_diagnostics: dict[str, float] = {}
         self._latent: RSSMState | None = None
         self._prev_actions: th.Tensor | None = None
         if _init_setup_model:
@@ -239,7 +287,15 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
 
     def _check_arguments(self) -> None:
         """Validate the hyperparameters early, with messages that name the argument to change."""
-        for name in ("n_steps", "n_epochs", "imagination_horizon", "collect_interval", "sequence_batch_size"):
+        names = (
+            "n_steps",
+            "n_epochs",
+            "imagination_horizon",
+            "collect_interval",
+            "sequence_batch_size",
+            "policy_update_interval",
+        )
+        for name in names:
             value = getattr(self, name)
             _check(isinstance(value, (int, np.integer)) and value >= 1, f"{name} must be an integer >= 1, got {value!r}")
         for name in ("seed_steps", "seed_episodes"):
@@ -259,7 +315,24 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
         )
         _check(0.0 <= self.gamma <= 1.0, f"gamma must be in [0, 1], got {self.gamma}")
         _check(0.0 <= self.gae_lambda <= 1.0, f"gae_lambda must be in [0, 1], got {self.gae_lambda}")
-        _check(self.exploration_noise >= 0.0, f"exploration_noise must be >= 0, got {self.exploration_noise}")
+        _check(
+            self.exploration_noise is None or self.exploration_noise >= 0.0,
+            f"exploration_noise must be >= 0 or None, got {self.exploration_noise}",
+        )
+        _check(
+            self.advantage_scale is None or self.advantage_scale in ADVANTAGE_SCALES,
+            f"advantage_scale must be one of {ADVANTAGE_SCALES}, got {self.advantage_scale!r}",
+        )
+        if self.normalize_advantage is not None and self.advantage_scale is not None:
+            _check(
+                self.advantage_scale == ("minibatch" if self.normalize_advantage else "none"),
+                f"normalize_advantage={self.normalize_advantage} and advantage_scale={self.advantage_scale!r} say two "
+                "different things: give advantage_scale alone (normalize_advantage=True is 'minibatch', False 'none')",
+            )
+        _check(
+            self.slow_critic_rate is None or 0.0 < self.slow_critic_rate <= 1.0,
+            f"slow_critic_rate must be in (0, 1] or None (no slow critic), got {self.slow_critic_rate}",
+        )
         _check(self.eta > 0.0, f"eta must be > 0 (the margin of Eq. 9), got {self.eta}")
         _check(0.0 < self.alpha <= 1.0, f"alpha must be in (0, 1] (the class-K slope of Eq. 7), got {self.alpha}")
         _check(0.0 < self.unsafe_threshold < 1.0, f"unsafe_threshold must be in (0, 1), got {self.unsafe_threshold}")
@@ -324,6 +397,10 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
     def _setup_model(self) -> None:
         # Checked here rather than in __init__ so that load() checks the saved hyperparameters too.
         self._check_arguments()
+        if self.advantage_scale is None:  # normalize_advantage None: the default; a bool: its older meaning
+            self.advantage_scale = {None: "percentile", True: "minibatch", False: "none"}[self.normalize_advantage]
+        # kept in step with advantage_scale (so that a reload checks as consistent): None for the percentile scale
+        self.normalize_advantage = {"minibatch": True, "none": False}.get(self.advantage_scale)
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         self.policy = self.policy_class(  # type: ignore[assignment]
@@ -338,6 +415,15 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
         if not isinstance(self.policy, BEVPolicy):
             raise TypeError(f"policy must be BEVPolicy or a subclass, got {type(self.policy).__name__}")
         self.policy = self.policy.to(self.device)
+        if self.exploration_noise is None:
+            self.exploration_noise = 0.1 if self.policy.action_dist_name == "clipped_gaussian" else 0.0
+        if self.slow_critic_rate is not None and self.policy.slow_critic is None and "slow_critic" not in self.policy_kwargs:
+            self.slow_critic_rate = None  # a checkpoint from before the slow critic: the online critic, as it trained
+        if self.slow_critic_rate is not None and self.policy.slow_critic is None:
+            raise ValueError(
+                f"slow_critic_rate={self.slow_critic_rate} needs a policy with a slow critic: pass "
+                "policy_kwargs=dict(slow_critic=True), or slow_critic_rate=None"
+            )
         self.replay_buffer = SequenceReplayBuffer(
             max(self.buffer_size // self.n_envs, self.chunk_length),
             self.observation_space,  # type: ignore[arg-type]
@@ -497,106 +583,79 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
 
     def _imagine(self, posterior: RSSMState, batch: SequenceBatch) -> dict[str, float]:
         """
-        Roll the current policy ``H`` steps through the prior from every posterior state, fill the imagination
-        buffer and compute GAE. Timing, for one start state (real row ``t`` of a chunk; DESIGN section 4's rows)::
-
-            real rows      o_t, a_{t-1}, r_t, c_t, is_first_t   (is_first_t: the RSSM reset before z_t)
-            start          z_0 = posterior(o_t)        (detached: no gradient into the filter)
-
-            imagined step k:   0        1        2      ...   H-1        H
-            state              z_0      z_1      z_2          z_{H-1}    z_H
-            action             a_0      a_1      a_2          a_{H-1}
-            value              v_0      v_1      v_2          v_{H-1}    v_H (bootstrap only)
-            reward r_hat(z_k)  (real)   r_1      r_2          r_{H-1}    r_H
-            cost   c_hat(z_k)  (real)   c_1      c_2          c_{H-1}    c_H
-            cont   p(z_k)      p_0      p_1      p_2          p_{H-1}    p_H
-
-            buffer row k   = (z_k, a_k, log pi(a_k|z_k), v_k, reward r_{k+1}, cost c_{k+1}, cont p_{k+1},
-                              weight p_0 * ... * p_k)
-            delta_k        = r_{k+1} + gamma * p_{k+1} * v_{k+1} - v_k
-            advantage_k    = delta_k + gamma * lambda * p_{k+1} * advantage_{k+1}      (advantage_H = 0)
-
-        The heads on ``z_k`` predict what is received on *arriving* at ``z_k``, so the reward of taking ``a_k`` in
-        ``z_k`` is ``r_hat(z_{k+1})``; ``r_hat(z_0)`` belongs to the real step that led to ``o_t`` and is never used.
+        Roll the current policy ``H`` steps through the prior from every posterior state of a world-model batch
+        (:func:`~sb3_latent_safe.latent_swppo.imagination.imagine`, whose docstring has the timing diagram), fill
+        the imagination buffer, compute GAE and update the return scale.
 
         :param posterior: posterior states ``(B, L)`` of the world-model batch, detached
-        :param batch: that batch (its real rewards give the real return compared in the logs)
-        :return: diagnostics: imagined vs real return over the same start states and horizons, imagined cost
+        :param batch: that batch (its real rewards and costs give the real outcomes compared in the logs)
+        :return: diagnostics: imagined vs real return and cost over the same start states and horizons, the imagined
+            cost rate, the return scale and the action statistics (keys as logged, with their prefixes)
         """
-        world_model = self.policy.world_model
-        horizon = self.imagination_horizon
         n_chunks, length = posterior.belief.shape[:2]
         assert (n_chunks, length) == (self.sequence_batch_size, self.chunk_length), posterior.belief.shape
-        start = posterior.detach()
-        log_probs: list[th.Tensor] = []
+        imagined = imagine(self.policy, posterior, self.imagination_horizon, slow_values=self.slow_critic_rate is not None)
+        self._store(imagined)
+        outcomes = discounted_outcomes(imagined, batch, self.gamma)
+        weights = imagined.weights
+        low, high = self.action_space.low, self.action_space.high  # type: ignore[attr-defined]
+        return {
+            "train/imagined_return": outcomes["imagined_return"],
+            "train/real_return": outcomes["real_return"],
+            "train/return_gap": outcomes["return_gap"],
+            "safety/imagined_cost": outcomes["imagined_cost"],
+            "safety/real_cost": outcomes["real_cost"],
+            "safety/imagined_cost_rate": float((imagined.costs * weights).sum() / weights.sum().clamp(min=1e-8)),
+            "diagnostics/return_scale": self._update_return_scale(),
+            **{f"diagnostics/{name}": value for name, value in action_statistics(imagined, low, high).items()},
+        }
 
-        def act(features: th.Tensor) -> th.Tensor:
-            distribution = self.policy.get_distribution(features)
-            actions = distribution.get_actions()
-            log_probs.append(distribution.log_prob(actions))
-            return actions
+    def _store(self, imagined: Imagined) -> None:
+        """Write the imagined steps into the imagination buffer (rows of the module docstring) and compute GAE."""
+        self.imagination_buffer.store(
+            observations=imagined.features[:, :-1].transpose(0, 1),  # (N, H, F) -> (H, N, F)
+            actions=imagined.actions.transpose(0, 1),
+            log_probs=imagined.log_probs.T,
+            values=imagined.values[:, :-1].T,
+            rewards=imagined.rewards.T,
+            costs=imagined.costs.T,
+            continuation=imagined.continuation[:, 1:].T,
+            weights=imagined.weights.T,
+        )
+        self.imagination_buffer.compute_returns_and_advantage(last_values=imagined.values[:, -1])
 
-        with th.no_grad():
-            states, actions = world_model.rssm.imagine(start, act, horizon)  # (N, H + 1), actions (N, H, A)
-            features = world_model.features(states)  # (N, H + 1, F)
-            n_starts = features.shape[0]
-            values = self.policy.predict_values(features.flatten(0, 1)).reshape(n_starts, horizon + 1)
-            rewards = world_model.reward(features[:, 1:])  # r_hat(z_{k+1}): (N, H)
-            costs = world_model.cost_probability(features[:, 1:])
-            cont = world_model.continuation_probability(features)  # p_0 .. p_H: (N, H + 1)
-            weights = th.cumprod(cont[:, :-1], dim=1)  # p_0 * ... * p_k: (N, H)
-            self.imagination_buffer.store(
-                observations=features[:, :-1].transpose(0, 1),  # (N, H, F) -> (H, N, F)
-                actions=actions.transpose(0, 1),
-                log_probs=th.stack(log_probs, 0),  # H tensors of (N,) -> (H, N)
-                values=values[:, :-1].T,
-                rewards=rewards.T,
-                costs=costs.T,
-                continuation=cont[:, 1:].T,
-                weights=weights.T,
-            )
-            self.imagination_buffer.compute_returns_and_advantage(last_values=values[:, -1])
-            gap = self._return_gap(rewards, weights, batch)
-        imagined_cost = float((costs * weights).sum() / weights.sum().clamp(min=1e-8))
-        return {**gap, "imagined_cost_rate": imagined_cost}
-
-    def _return_gap(self, imagined_rewards: th.Tensor, weights: th.Tensor, batch: SequenceBatch) -> dict[str, float]:
+    def _update_return_scale(self) -> float:
         """
-        Imagined vs real discounted return from the same start states, over the real steps the chunk holds after
-        each start (at most ``H``, cut at a new episode): a measure of the world model's optimism. The real steps
-        come from the behaviour policy (with its noise), so part of the gap is policy change, not model error.
+        DreamerV3's return scale: EMAs (rate ``RETURN_SCALE_RATE``) of the 5th and 95th percentiles of the lambda-
+        returns in the imagination buffer; ``S`` is their difference. Updated for every advantage scale, so that
+        the logs compare; only ``"percentile"`` divides the advantages by ``max(1, S)``.
 
-        :param imagined_rewards: ``r_hat(z_{k+1})`` ``(N, H)``, ``N = B * L``
-        :param weights: continuation weights ``(N, H)``
-        :param batch: the world-model batch ``(B, L)``
-        :return: ``imagined_return``, ``real_return`` and ``return_gap`` (imagined minus real)
+        :return: ``S``
         """
-        n_chunks, length = batch.rewards.shape
-        horizon = imagined_rewards.shape[1]
-        imagined = (imagined_rewards * weights).reshape(n_chunks, length, horizon)
-        real_rewards, is_first, is_terminal = batch.rewards, batch.is_first, batch.is_terminal
-        inside = th.ones(n_chunks, length, dtype=th.bool, device=real_rewards.device)  # step j is in the chunk's episode
-        alive = ~is_terminal  # the real episode goes on after step j - 1
-        real_return = th.zeros(n_chunks, length, device=real_rewards.device)
-        imagined_return = th.zeros_like(real_return)
-        has_step = th.zeros_like(inside)
-        for j in range(1, min(horizon, length - 1) + 1):
-            inside = inside.clone()
-            inside[:, length - j :] = False
-            inside[:, : length - j] &= ~is_first[:, j:]
-            has_step |= inside
-            discount = self.gamma ** (j - 1)
-            real_next = th.zeros_like(real_return)
-            real_next[:, : length - j] = real_rewards[:, j:]
-            real_return += discount * real_next * (inside & alive)
-            imagined_return += discount * imagined[:, :, j - 1] * inside
-            terminal_next = th.zeros_like(inside)
-            terminal_next[:, : length - j] = is_terminal[:, j:]
-            alive = alive & ~terminal_next
-        count = has_step.sum().clamp(min=1)
-        imagined_mean = float((imagined_return * has_step).sum() / count)
-        real_mean = float((real_return * has_step).sum() / count)
-        return {"imagined_return": imagined_mean, "real_return": real_mean, "return_gap": imagined_mean - real_mean}
+        low, high = np.percentile(self.imagination_buffer.returns, (5.0, 95.0))
+        rate = self.RETURN_SCALE_RATE
+        old_low, old_high = self._return_percentiles
+        self._return_percentiles = (old_low + rate * (float(low) - old_low), old_high + rate * (float(high) - old_high))
+        return self._return_percentiles[1] - self._return_percentiles[0]
+
+    def _on_policy_model_error(self) -> dict[str, float]:
+        """
+        The world model's error where the current policy drives: from the posterior of every step of the newest real
+        rollout (``n_steps`` per env, acted by the policy before this update), imagined against real discounted return
+        and cost over the same steps. Measured with the RNG state saved and restored, so it never changes training.
+
+        :return: ``diagnostics/onpolicy_*`` keys; empty while the replay buffer holds too few steps
+        """
+        batch = newest_rollout(self.replay_buffer, min(self.n_steps, self.replay_buffer.buffer_size))
+        if batch is None:
+            return {}
+        world_model = self.policy.world_model
+        devices = [self.device.index or 0] if self.device.type == "cuda" else []
+        with th.no_grad(), th.random.fork_rng(devices=devices):
+            posterior, _ = world_model.rssm.observe(world_model.encode(batch.observations), batch.actions, batch.is_first)
+            imagined = imagine(self.policy, posterior, self.imagination_horizon)
+            outcomes = discounted_outcomes(imagined, batch, self.gamma)
+        return {f"diagnostics/onpolicy_{name}": value for name, value in outcomes.items()}
 
     def _policy_loss(
         self, data: ImaginationBufferSamples, clip_range: float, clip_range_vf: float | None
@@ -620,8 +679,11 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
             return (weights * x).sum() / total_weight
 
         advantages = data.advantages
-        if self.normalize_advantage and len(advantages) > 1:
+        if self.advantage_scale == "minibatch" and len(advantages) > 1:
             advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+        elif self.advantage_scale == "percentile":
+            low, high = self._return_percentiles
+            advantages = advantages / max(1.0, high - low)
         ratio = th.exp(log_prob - data.old_log_prob)
         surrogate = th.min(advantages * ratio, advantages * th.clamp(ratio, 1 - clip_range, 1 + clip_range))
         policy_loss = -weighted_mean(surrogate)
@@ -689,18 +751,29 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
             if self.verbose >= 1:
                 print(f"Early stopping an update at approx_kl {stats['approx_kl']:.3f}")
             return False
-        actor_params = self.policy.actor_critic_parameters()
+        actor_critic_params = self.policy.actor_critic_parameters()
+        actor_params = self.policy.actor_parameters()
         barrier_params = list(self.policy.barrier.parameters())
         self.policy.optimizer.zero_grad(set_to_none=True)
         self.policy.barrier_optimizer.zero_grad(set_to_none=True)
-        # The barrier learns from L_b alone; the actor-critic from the PPO loss and barrier_coef * L_b.
+        # The barrier learns from L_b alone; the actor-critic from the PPO loss and barrier_coef * L_b, whose gradients
+        # on the actor are measured apart (two backward passes accumulating into the same .grad).
         barrier.total.backward(inputs=barrier_params, retain_graph=self.barrier_to_actor)
-        actor_loss = loss + self.barrier_coef * barrier.total if self.barrier_to_actor else loss
-        actor_loss.backward(inputs=actor_params)
-        nn.utils.clip_grad_norm_(actor_params, self.max_grad_norm)
+        loss.backward(inputs=actor_critic_params)
+        ppo_grads = [p.grad.clone() if p.grad is not None else th.zeros_like(p) for p in actor_params]
+        logs["diagnostics/actor_grad_norm_ppo"].append(float(th.linalg.vector_norm(th.stack([g.norm() for g in ppo_grads]))))
+        actor_loss = loss
+        if self.barrier_to_actor:
+            (self.barrier_coef * barrier.total).backward(inputs=actor_params)
+            barrier_norms = [(p.grad - g).norm() for p, g in zip(actor_params, ppo_grads, strict=True) if p.grad is not None]
+            logs["diagnostics/actor_grad_norm_barrier"].append(float(th.linalg.vector_norm(th.stack(barrier_norms))))
+            actor_loss = loss + self.barrier_coef * barrier.total
+        nn.utils.clip_grad_norm_(actor_critic_params, self.max_grad_norm)
         nn.utils.clip_grad_norm_(barrier_params, self.max_grad_norm)
         self.policy.optimizer.step()
         self.policy.barrier_optimizer.step()
+        if self.slow_critic_rate is not None:
+            self.policy.update_slow_critic(self.slow_critic_rate)
         for name, value in stats.items():
             logs[f"train/{name}"].append(value)
         logs["train/loss"].append(actor_loss.item())
@@ -712,21 +785,26 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
         return True
 
     def train(self) -> None:
-        """``collect_interval`` updates of world model, imagination, actor-critic and barrier (module docstring)."""
+        """``collect_interval`` world-model updates, with imagination, actor-critic and barrier updates (module docstring)."""
         if not self._ready_to_train():
             return
+        logs: dict[str, list[float]] = defaultdict(list)
+        for name, value in self._on_policy_model_error().items():  # before any update: the policy that acted
+            logs[name].append(value)
         self.policy.set_training_mode(True)
         self._update_learning_rate([self.policy.optimizer, self.policy.barrier_optimizer])
         clip_range = self.clip_range(self._current_progress_remaining)  # type: ignore[operator]
         clip_range_vf = None if self.clip_range_vf is None else self.clip_range_vf(self._current_progress_remaining)  # type: ignore[operator]
-        logs: dict[str, list[float]] = defaultdict(list)
         for _ in range(self.collect_interval):
             batch = self.replay_buffer.sample(self.sequence_batch_size, self.chunk_length)
             wm_metrics, posterior = self._train_world_model(batch)
+            self._n_world_model_updates += 1
             for name, value in wm_metrics.items():
                 logs[f"world_model/{name}"].append(value)
+            if self._n_world_model_updates % self.policy_update_interval:
+                continue
             for name, value in self._imagine(posterior, batch).items():
-                logs[f"train/{name}" if "return" in name else f"safety/{name}"].append(value)
+                logs[name].append(value)
             buffer = self.imagination_buffer
             logs["train/explained_variance"].append(
                 float(explained_variance(buffer.values.flatten(), buffer.returns.flatten()))
@@ -740,13 +818,21 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
                 self._n_updates += 1
                 if not continue_training:
                     break
-        for name, values in logs.items():
-            self.logger.record(name, float(np.nanmean(values)) if not np.all(np.isnan(values)) else float("nan"))
-        self.logger.record("train/std", th.exp(self.policy.log_std).mean().item())
-        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        self.logger.record("train/clip_range", clip_range)
+        diagnostics = {
+            name: float(np.nanmean(values)) if not np.all(np.isnan(values)) else float("nan") for name, values in logs.items()
+        }
+        stds = [
+            value for name, value in diagnostics.items() if name.startswith("diagnostics/action") and name.endswith("_std")
+        ]
+        if stds:  # the policy's std, averaged over the action dimensions (and, for the bounded ones, the states)
+            diagnostics["train/std"] = float(np.mean(stds))
+        diagnostics["train/clip_range"] = float(clip_range)
         if clip_range_vf is not None:
-            self.logger.record("train/clip_range_vf", clip_range_vf)
+            diagnostics["train/clip_range_vf"] = float(clip_range_vf)
+        for name, value in diagnostics.items():
+            self.logger.record(name, value)
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.train_diagnostics = diagnostics
 
     def learn(
         self: SelfLatentSWPPO,
@@ -792,8 +878,7 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
         found = (buffer.obs_shape, buffer.action_dim, buffer.n_envs)
         if found != expected:
             raise ValueError(
-                f"replay buffer at {path} holds (frame shape, action size, n_envs) = {found}, but this model needs "
-                f"{expected}"
+                f"replay buffer at {path} holds (frame shape, action size, n_envs) = {found}, but this model needs {expected}"
             )
         self.replay_buffer = buffer
 

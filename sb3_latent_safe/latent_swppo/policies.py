@@ -6,11 +6,14 @@ The policy owns three parts, each with its own optimizer:
 - ``world_model`` (:class:`~sb3_latent_safe.common.world_model.LatentWorldModel`, ``world_model_optimizer``):
   encodes BEV frames and filters them into the latent state ``z_t = (h_t, s_t)``;
 - the actor and critic of SB3's ``ActorCriticPolicy`` (``optimizer``): MLPs on the latent features
-  ``[h_t, s_t]``, a diagonal Gaussian over actions and a value ``v(z_t)``. The dynamics only see clipped actions,
-  so a mean past a bound gets no return signal back (every sample clips to the same action); in imagination it
-  did drift there (full brake, mean -4, after 9k TrainMix steps). ``bounded_mean=True`` squashes the mean into the
-  bounds, as the Dreamer family does; it is not the default because it learned LaneKeep worse in our runs
-  (docs/latent_swppo.md);
+  ``[h_t, s_t]``, an action distribution and a value ``v(z_t)``. ``action_dist`` picks the distribution:
+  ``"bounded_normal"`` (DreamerV3's: location and std from the state, both bounded; what LatentSWPPO builds by
+  default), ``"beta"`` (RoachPPO's) or ``"clipped_gaussian"`` (SB3's diagonal Gaussian with a state-independent
+  std, clipped to the bounds in the env and the dynamics: the policy's own default, which checkpoints from before
+  the option load as). A clipped Gaussian whose mean drifts past a bound gets no return signal back (every sample
+  clips to the same action); in imagination it did (full brake, mean -4, after 9k TrainMix steps:
+  docs/latent_swppo.md). ``slow_critic=True`` adds a slowly updated copy of the critic (``slow_critic``), which
+  LatentSWPPO uses for the imagined values (DreamerV2's target critic);
 - ``barrier`` (:class:`~sb3_latent_safe.common.barrier.BarrierNetwork`, ``barrier_optimizer``): ``B(z_t)``.
 
 Inputs differ by method, as in sb3-contrib's recurrent policies: :meth:`BEVPolicy.predict` takes frames and a
@@ -19,6 +22,8 @@ recurrent state (it filters them through the world model), while ``forward``, ``
 imagination. ``observation_space`` is the frame space, as for every SB3 policy.
 """
 
+import copy
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -31,10 +36,14 @@ from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
 from sb3_latent_safe.common.barrier import BarrierNetwork
+from sb3_latent_safe.common.distributions import BetaDistribution, BoundedNormalDistribution
 from sb3_latent_safe.common.validation import check_observation
 from sb3_latent_safe.common.world_model import LatentWorldModel, RSSMState
 
-__all__ = ["BEVPolicy", "LatentFeatures"]
+__all__ = ["ACTION_DISTRIBUTIONS", "BEVPolicy", "LatentFeatures"]
+
+#: the values of ``BEVPolicy(action_dist=...)``
+ACTION_DISTRIBUTIONS = ("clipped_gaussian", "bounded_normal", "beta")
 
 
 class LatentFeatures(BaseFeaturesExtractor):
@@ -64,7 +73,7 @@ class BEVPolicy(ActorCriticPolicy):
     :param activation_fn: activation of the actor and critic
     :param ortho_init: orthogonal initialisation of the actor and critic
     :param use_sde: must be False (gSDE is not supported)
-    :param log_std_init: initial log standard deviation of the Gaussian policy
+    :param log_std_init: initial log standard deviation of the clipped Gaussian (unused by the other distributions)
     :param optimizer_class: optimizer of the actor-critic and of the barrier
     :param optimizer_kwargs: its keyword arguments, without the learning rate
     :param world_model_kwargs: ``preset`` (``"default"`` or ``"paper"``) and any field of
@@ -72,8 +81,13 @@ class BEVPolicy(ActorCriticPolicy):
         ``world_model_optimizer``)
     :param barrier_kwargs: ``net_arch`` and ``activation_fn`` of the
         :class:`~sb3_latent_safe.common.barrier.BarrierNetwork`
-    :param bounded_mean: squash the Gaussian's mean into the action bounds, ``centre + half_range * tanh(x)``
-        (the samples are not squashed: they are clipped, as in the env); False (default): SB3's unbounded mean
+    :param action_dist: ``"clipped_gaussian"`` (default here; LatentSWPPO passes ``"bounded_normal"`` to new
+        models), ``"bounded_normal"`` or ``"beta"`` (see the module docstring)
+    :param bounded_mean: for ``"clipped_gaussian"`` only: squash the Gaussian's mean into the action bounds,
+        ``centre + half_range * tanh(x)`` (the samples are still clipped, not squashed); None or False: SB3's
+        unbounded mean. The other distributions are bounded already: giving it with them is an error
+    :param slow_critic: keep a slowly updated copy of the critic, :attr:`slow_critic` (updated by
+        :meth:`update_slow_critic`); False: none (checkpoints from before the option)
     """
 
     world_model: LatentWorldModel
@@ -93,10 +107,29 @@ class BEVPolicy(ActorCriticPolicy):
         optimizer_kwargs: dict[str, Any] | None = None,
         world_model_kwargs: dict[str, Any] | None = None,
         barrier_kwargs: dict[str, Any] | None = None,
-        bounded_mean: bool = False,
+        action_dist: str = "clipped_gaussian",
+        bounded_mean: bool | None = None,
+        slow_critic: bool = False,
     ):
         if use_sde:
             raise ValueError("BEVPolicy does not support gSDE: use_sde must be False")
+        if action_dist not in ACTION_DISTRIBUTIONS:
+            raise ValueError(f"action_dist must be one of {ACTION_DISTRIBUTIONS}, got {action_dist!r}")
+        if bounded_mean is not None and action_dist != "clipped_gaussian":
+            raise ValueError(
+                f"bounded_mean={bounded_mean} was given with action_dist={action_dist!r}, which is bounded already: "
+                "bounded_mean only modifies 'clipped_gaussian'; drop it"
+            )
+        bounded_mean = bool(bounded_mean)
+        # set before super().__init__, which calls _build()
+        self.action_dist_name = action_dist
+        if action_dist != "clipped_gaussian" and not (
+            np.isfinite(action_space.low).all() and np.isfinite(action_space.high).all()
+        ):
+            raise ValueError(
+                f"action_dist={action_dist!r} needs finite action bounds, got low={action_space.low}, "
+                f"high={action_space.high}: bound the action space or pass policy_kwargs=dict(action_dist='clipped_gaussian')"
+            )
         if bounded_mean and not (np.isfinite(action_space.low).all() and np.isfinite(action_space.high).all()):
             raise ValueError(
                 f"bounded_mean=True needs finite action bounds, got low={action_space.low}, high={action_space.high}: "
@@ -134,6 +167,11 @@ class BEVPolicy(ActorCriticPolicy):
         self.register_buffer("_action_centre", (high + low) / 2 if bounded_mean else th.zeros_like(low), persistent=False)
         self.register_buffer("_action_half_range", (high - low) / 2 if bounded_mean else th.ones_like(low), persistent=False)
         self.barrier_kwargs = dict(barrier_kwargs or {})
+        self.slow_critic: nn.Module | None = None
+        if slow_critic:
+            # the critic's own layers, copied: features -> value (the features extractor is the identity)
+            self.slow_critic = copy.deepcopy(nn.Sequential(self.mlp_extractor.value_net, self.value_net))
+            self.slow_critic.requires_grad_(False)
         self.world_model = world_model
         self.barrier = BarrierNetwork(world_model.feature_dim, **self.barrier_kwargs)
         self.world_model_optimizer = world_model.make_optimizer()
@@ -148,20 +186,59 @@ class BEVPolicy(ActorCriticPolicy):
         for key in ("squash_output", "full_std", "use_expln"):  # gSDE options, which BEVPolicy does not take
             data.pop(key, None)
         data.update(
-            world_model_kwargs=self.world_model_kwargs, barrier_kwargs=self.barrier_kwargs, bounded_mean=self.bounded_mean
+            world_model_kwargs=self.world_model_kwargs,
+            barrier_kwargs=self.barrier_kwargs,
+            action_dist=self.action_dist_name,
+            bounded_mean=self.bounded_mean if self.action_dist_name == "clipped_gaussian" else None,
+            slow_critic=self.slow_critic is not None,
         )
         return data
 
+    def _build(self, lr_schedule: Schedule) -> None:
+        super()._build(lr_schedule)  # SB3's Gaussian head: replaced below for the bounded distributions
+        if self.action_dist_name == "clipped_gaussian":
+            return
+        dist_class = BoundedNormalDistribution if self.action_dist_name == "bounded_normal" else BetaDistribution
+        self.action_dist = dist_class(self.action_space)  # type: ignore[assignment, arg-type]
+        self.action_net = self.action_dist.proba_distribution_net(self.mlp_extractor.latent_dim_pi)  # type: ignore[call-arg]
+        del self.log_std
+        if self.ortho_init:
+            # small outputs: the location starts at the centre and the std near its initial value
+            self.action_net.apply(partial(self.init_weights, gain=0.01))
+        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
+
     def _get_action_dist_from_latent(self, latent_pi: th.Tensor) -> Distribution:
-        """SB3's diagonal Gaussian, with its mean squashed into the action bounds when ``bounded_mean``."""
-        mean_actions = self.action_net(latent_pi)
+        """The action distribution (``action_dist``); the clipped Gaussian's mean is squashed when ``bounded_mean``."""
+        params = self.action_net(latent_pi)
+        if self.action_dist_name != "clipped_gaussian":
+            return self.action_dist.proba_distribution(params)  # type: ignore[call-arg]
         if self.bounded_mean:
-            mean_actions = self._action_centre + self._action_half_range * th.tanh(mean_actions)
-        return self.action_dist.proba_distribution(mean_actions, self.log_std)  # type: ignore[call-arg]
+            params = self._action_centre + self._action_half_range * th.tanh(params)
+        return self.action_dist.proba_distribution(params, self.log_std)  # type: ignore[call-arg]
+
+    def predict_slow_values(self, features: th.Tensor) -> th.Tensor:
+        """:return: the slow critic's values ``(N, 1)`` (the online critic's when there is no slow critic)"""
+        if self.slow_critic is None:
+            return self.predict_values(features)
+        return self.slow_critic(features)
+
+    @th.no_grad()
+    def update_slow_critic(self, rate: float) -> None:
+        """Move the slow critic towards the online one: ``slow <- (1 - rate) * slow + rate * online``."""
+        if self.slow_critic is None:
+            return
+        online = nn.Sequential(self.mlp_extractor.value_net, self.value_net)
+        for slow, current in zip(self.slow_critic.parameters(), online.parameters(), strict=True):
+            slow.lerp_(current, rate)
 
     def actor_critic_parameters(self) -> list[nn.Parameter]:
         """:return: the parameters of the actor and critic (those of ``optimizer``), without world model and barrier"""
         return [param for group in self.optimizer.param_groups for param in group["params"]]
+
+    def actor_parameters(self) -> list[nn.Parameter]:
+        """:return: the actor's parameters alone: its MLP, its head and (clipped Gaussian) ``log_std``"""
+        params = [*self.mlp_extractor.policy_net.parameters(), *self.action_net.parameters()]
+        return params + ([self.log_std] if isinstance(getattr(self, "log_std", None), nn.Parameter) else [])
 
     # ----- latent state -------------------------------------------------------------------------------------------
 
