@@ -401,6 +401,8 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
             self.advantage_scale = {None: "percentile", True: "minibatch", False: "none"}[self.normalize_advantage]
         # kept in step with advantage_scale (so that a reload checks as consistent): None for the percentile scale
         self.normalize_advantage = {"minibatch": True, "none": False}.get(self.advantage_scale)
+        # SB3's load() restores the saved EMAs through JSON, as a list
+        self._return_percentiles = (float(self._return_percentiles[0]), float(self._return_percentiles[1]))
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         self.policy = self.policy_class(  # type: ignore[assignment]
