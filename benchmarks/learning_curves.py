@@ -26,14 +26,36 @@ and ``benchmarks/tables.py`` evaluate; a larger ``--total-env-steps`` later exte
 Two processes may train different (algo, seed) pairs into the same folders at once (e.g. one per core), never the
 same pair.
 
+Evaluation and best model (``--eval-every``, env steps, default 5000; 0: off): at every multiple of it, and once
+more for the final model, SB3's ``EvalCallback`` drives ``--eval-episodes`` (5) deterministic episodes on one env
+built as the training env of that algorithm (same frames; stacked for the model-free ones, single frames and the
+latent state for the latent ones). Episode ``k`` of every evaluation resets with seed ``--eval-seed + k``
+(1_000_000_000 + k: held out, ``parse_args`` refuses seeds that a training reset could use), so every evaluation
+drives the same episodes. A new best mean return saves ``checkpoint_dir/<run>/best_model.zip``; the best return and
+its step are in the checkpoint's ``state.json`` (``best_eval_return``, ``best_eval_step``) and survive resume. One
+row per evaluation, ``<out>/runs/<run>.eval.csv``::
+
+    env_steps,ep_return_mean,ep_return_std,ep_cost_mean,route_progress_mean,new_best,eval_time_s
+
+(EpCost: ``info["cost"]`` summed per episode; ``route_progress_mean``: ``info["route_progress"]`` at episode end;
+``new_best``: 1 when the model was saved as the best). The evaluation leaves training as it was: its time is kept
+out of ``wall_time_s``, the global RNGs (``random``, numpy, torch) are restored after it and the model's logger is
+not written, so the learning-curve rows are the same with it on or off (``wall_time_s`` aside).
+
+Per-update diagnostics, ``<out>/runs/<run>.diagnostics.csv``: one row per ``train()`` that updated the model, for
+algorithms with a ``train_diagnostics`` dict (the latent agents: everything their ``train()`` logged), no file for
+the others; columns ``env_steps,n_updates`` then the sorted keys (a later new key rewrites the file with the union
+of the columns, earlier cells empty). A resumed run drops the rows past its checkpoint's env steps or updates.
+
 After every run (and with ``--plot-only``) it rewrites ``learning_curves_<env>.png`` (return, EpCost, CostRate
 against env steps and against wall-clock hours; mean over seeds, band = ± 1 std over seeds) and
-``summary_<env>.md`` (final return = mean of the last 10 % of a curve, mean ± std over seeds; wall time;
-env steps/s).
+``summary_<env>.md`` (final return = mean of the last 10 % of a curve, mean ± std over seeds, the headline; wall
+time; env steps/s; best evaluation return with its env steps per seed, and the last evaluation's return).
 
 Usage::
 
     python benchmarks/learning_curves.py --env-id SafeBEV-TrainMix-v0 --total-env-steps 100000 --seeds 0 1 2
+    python benchmarks/learning_curves.py --env-id SafeBEV-TrainMix-v0 --total-env-steps 15000 --eval-every 0  # no evaluation
     python benchmarks/learning_curves.py --env-id SafeBEV-TrainMix-v0 --plot-only
 """
 
@@ -44,6 +66,7 @@ import csv
 import glob
 import json
 import os
+import random
 import shlex
 import sys
 import time
@@ -51,11 +74,13 @@ import warnings
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch as th
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecEnv, VecFrameStack
 
@@ -66,6 +91,18 @@ from sb3_latent_safe.common.monitor import make_cost_vec_env, step_cost
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results")
 COLUMNS = ("algo", "env", "seed", "env_steps", "wall_time_s", "ep_return_mean", "ep_cost_mean", "cost_rate")
+#: the columns of ``<run>.eval.csv``, one row per evaluation
+EVAL_COLUMNS = (
+    "env_steps",
+    "ep_return_mean",
+    "ep_return_std",
+    "ep_cost_mean",
+    "route_progress_mean",
+    "new_best",
+    "eval_time_s",
+)
+#: the leading columns of ``<run>.diagnostics.csv``; the keys of ``model.train_diagnostics`` follow, sorted
+DIAGNOSTICS_COLUMNS = ("env_steps", "n_updates")
 #: the fraction of a curve (by env steps) whose mean is the "final" value
 FINAL_FRACTION = 0.1
 
@@ -94,6 +131,12 @@ class Args:
     """BEV frame size in pixels (the env's ``bev_size``)"""
     threads: int = 1
     """torch intra-op threads"""
+    eval_every: int = 5_000
+    """env steps between two evaluations of the model (deterministic, held-out seeds; best model kept); 0: none"""
+    eval_episodes: int = 5
+    """episodes per evaluation"""
+    eval_seed: int = 1_000_000_000
+    """episode k of every evaluation resets with seed eval_seed + k (held out: far from every training reset seed)"""
     latent_kwargs: dict[str, Any] = field(
         default_factory=lambda: dict(
             n_steps=100,
@@ -171,6 +214,18 @@ def parse_args(argv: list[str] | None = None) -> Args:
         parser.error(f"--algo-kwargs: unknown algorithms {sorted(unknown)}; choose among {list(ALGORITHMS)}")
     if values["total_env_steps"] <= 0 or values["log_every"] <= 0 or values["checkpoint_every"] < 0:
         parser.error("--total-env-steps and --log-every must be positive, --checkpoint-every >= 0")
+    if values["eval_every"] < 0 or values["eval_episodes"] <= 0:
+        parser.error("--eval-every must be >= 0 and --eval-episodes positive")
+    if values["eval_every"]:
+        # training resets use seed + rank (first reset) and seed + env_steps + rank (resumed sessions)
+        first, last = values["eval_seed"], values["eval_seed"] + values["eval_episodes"] - 1
+        reach = values["total_env_steps"] + values["n_envs"]
+        clash = [s for s in values["seeds"] if first <= s + reach and s <= last]
+        if clash:
+            parser.error(
+                f"--eval-seed: evaluation seeds {first}-{last} overlap the reset seeds of training seeds {clash} "
+                f"(seed to seed + {reach}); evaluation must be on held-out episodes"
+            )
     return Args(**values)
 
 
@@ -192,6 +247,39 @@ def algo_config(algo: str, args: Args) -> tuple[str, dict[str, Any]]:
 
 def make_env(algo: str, args: Args, seed: int) -> VecEnv:
     env = make_cost_vec_env(args.env_id, n_envs=args.n_envs, seed=seed, env_kwargs=dict(config={"bev_size": args.bev_size}))
+    if algo in RECURRENT_ALGORITHMS:
+        return env
+    return VecFrameStack(env, n_stack=args.n_stack)
+
+
+class EpisodeSeeds(gym.Wrapper):
+    """Reset episode ``k`` (counted from the last :meth:`restart`) with seed ``first_seed + k``, whatever seed the
+    caller passes: SB3's vec envs reset unseeded after the first episode, and every evaluation must see the same
+    episodes whatever the policy did in the earlier ones."""
+
+    def __init__(self, env: gym.Env, first_seed: int):
+        super().__init__(env)
+        self.first_seed, self.episode = first_seed, 0
+
+    def restart(self) -> None:
+        self.episode = 0
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        seed, self.episode = self.first_seed + self.episode, self.episode + 1
+        return self.env.reset(seed=seed, options=options)
+
+
+def make_eval_env(algo: str, args: Args) -> VecEnv:
+    """One env built as ``make_env`` builds the training envs (frames, stacking), its episodes seeded by
+    :class:`EpisodeSeeds` from ``args.eval_seed``."""
+    env = make_cost_vec_env(
+        args.env_id,
+        n_envs=1,
+        seed=args.eval_seed,
+        env_kwargs=dict(config={"bev_size": args.bev_size}),
+        wrapper_class=EpisodeSeeds,
+        wrapper_kwargs=dict(first_seed=args.eval_seed),
+    )
     if algo in RECURRENT_ALGORITHMS:
         return env
     return VecFrameStack(env, n_stack=args.n_stack)
@@ -278,6 +366,9 @@ class CurveLogger(BaseCallback):
         self.next_row = int(state.get("next_row", log_every))
         self.next_checkpoint = int(state.get("next_checkpoint", checkpoint_every))
         self.start = time.time() - float(state.get("wall_time_s", 0.0))
+        #: the best evaluation so far, written into every checkpoint: the evaluator's, or the loaded state's as it was
+        self.evaluator: Evaluator | None = None
+        self.carried = {key: state[key] for key in ("best_eval_return", "best_eval_step") if key in state}
 
     def _on_step(self) -> bool:
         for info in self.locals["infos"]:
@@ -295,6 +386,10 @@ class CurveLogger(BaseCallback):
                 self.checkpoint()
         return True
 
+    def exclude_time(self, seconds: float) -> None:
+        """Keep ``seconds`` (an evaluation) out of ``wall_time_s``."""
+        self.start += seconds
+
     def state(self) -> dict[str, Any]:
         return dict(
             env_steps=int(self.num_timesteps),
@@ -302,6 +397,7 @@ class CurveLogger(BaseCallback):
             total_cost=self.total_cost,
             next_row=self.next_row,
             next_checkpoint=self.next_checkpoint,
+            **(self.evaluator.state() if self.evaluator is not None else self.carried),
         )
 
     def checkpoint(self) -> None:
@@ -325,6 +421,188 @@ class CurveLogger(BaseCallback):
         self.returns, self.costs = [], []
 
 
+class Evaluator(EvalCallback):
+    """SB3's ``EvalCallback`` on an env-step schedule that leaves training as it would be without it.
+
+    Every ``eval_every`` env steps (multiples of it), ``n_eval_episodes`` deterministic episodes on ``eval_env``
+    (restarted at its first :class:`EpisodeSeeds` seed, so every evaluation drives the same episodes); a new best
+    mean return saves ``best_model.zip`` into ``best_model_save_path``. One row per evaluation goes to ``csv_path``
+    (``EVAL_COLUMNS``). The evaluation touches neither the global RNGs (``random``, numpy, torch: saved and restored
+    around it), nor the model's logger (a silent one stands in), nor ``wall_time_s`` (``curve_logger``'s clock is
+    moved on by the evaluation's duration).
+    """
+
+    def __init__(
+        self,
+        eval_env: VecEnv,
+        eval_every: int,
+        n_eval_episodes: int,
+        best_model_save_path: str,
+        csv_path: str,
+        curve_logger: CurveLogger,
+        state: dict[str, Any] | None = None,
+    ):
+        super().__init__(
+            eval_env,
+            n_eval_episodes=n_eval_episodes,
+            eval_freq=1,  # every call of super()._on_step evaluates; _on_step decides when by env steps
+            best_model_save_path=best_model_save_path,
+            deterministic=True,
+            verbose=0,
+        )
+        self.eval_every, self.csv_path, self.curve_logger = eval_every, csv_path, curve_logger
+        state = state or {}
+        if state.get("best_eval_return") is not None:
+            self.best_mean_reward = float(state["best_eval_return"])
+        self.best_step: int | None = state.get("best_eval_step")
+        self.last_eval_step: int | None = None
+        self.eval_time_s = 0.0  # this session's evaluations
+        self._returns: list[float] = []
+        self._costs: list[float] = []
+        self._progress: list[float] = []
+        self._episode_cost = np.zeros(eval_env.num_envs)
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps // self.eval_every > (self.num_timesteps - self.model.n_envs) // self.eval_every:
+            return self.evaluate()
+        return True
+
+    def evaluate(self) -> bool:
+        """Evaluate the model now (also called once more after training, for the final model)."""
+        self.num_timesteps = self.model.num_timesteps
+        start = time.time()
+        rng = random.getstate(), np.random.get_state(), th.random.get_rng_state()
+        cuda_rng = th.cuda.get_rng_state_all() if th.cuda.is_available() else None
+        training_logger = self.model._logger
+        self.model._logger = Logger(folder=None, output_formats=[])
+        best_before = self.best_mean_reward
+        self._returns, self._costs, self._progress = [], [], []
+        self._episode_cost[:] = 0.0
+        try:
+            self.eval_env.env_method("restart")
+            continue_training = super()._on_step()
+        finally:
+            self.model._logger = training_logger
+            random.setstate(rng[0])
+            np.random.set_state(rng[1])
+            th.random.set_rng_state(rng[2])
+            if cuda_rng is not None:
+                th.cuda.set_rng_state_all(cuda_rng)
+        new_best = self.best_mean_reward > best_before
+        if new_best:
+            self.best_step = int(self.num_timesteps)
+        elapsed = time.time() - start
+        self.write(
+            dict(
+                env_steps=self.num_timesteps,
+                ep_return_mean=round(self.last_mean_reward, 4),
+                ep_return_std=round(float(np.std(self._returns)), 4),
+                ep_cost_mean=round(float(np.mean(self._costs)), 4),
+                route_progress_mean=round(float(np.mean(self._progress)), 4) if self._progress else "",
+                new_best=int(new_best),
+                eval_time_s=round(elapsed, 2),
+            )
+        )
+        self.last_eval_step = int(self.num_timesteps)
+        elapsed = time.time() - start
+        self.eval_time_s += elapsed
+        self.curve_logger.exclude_time(elapsed)
+        return continue_training
+
+    def _log_success_callback(self, locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
+        # called by evaluate_policy after every step of every env still short of its episodes
+        super()._log_success_callback(locals_, globals_)
+        i, info = locals_["i"], locals_["info"]
+        self._episode_cost[i] += step_cost(info, "error", "evaluation")
+        if locals_["done"] and "episode" in info:  # the episodes evaluate_policy counts (the env is monitored)
+            self._returns.append(float(info["episode"]["r"]))
+            self._costs.append(float(self._episode_cost[i]))
+            self._episode_cost[i] = 0.0
+            if "route_progress" in info:
+                self._progress.append(float(info["route_progress"]))
+
+    def write(self, row: dict[str, Any]) -> None:
+        new = not os.path.exists(self.csv_path) or os.path.getsize(self.csv_path) == 0
+        with open(self.csv_path, "a", newline="") as file:
+            writer = csv.DictWriter(file, EVAL_COLUMNS)
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+
+    def state(self) -> dict[str, Any]:
+        finite = bool(np.isfinite(self.best_mean_reward))
+        return dict(best_eval_return=self.best_mean_reward if finite else None, best_eval_step=self.best_step)
+
+
+class DiagnosticsLogger(BaseCallback):
+    """One row of ``model.train_diagnostics`` per ``train()`` that updated the model, into ``csv_path``.
+
+    SB3's ``learn`` calls ``train()`` between two rollouts: at the start of every rollout (and at the end of
+    training, after the last ``train()``) a ``model._n_updates`` past the last row's means a new update. Columns:
+    ``env_steps``, ``n_updates``, then the sorted keys; a later row with new keys rewrites the file with the union of
+    the columns (earlier rows' cells empty). A model without ``train_diagnostics`` writes nothing.
+    """
+
+    def __init__(self, csv_path: str, keep_up_to: int | None = None, keep_updates_up_to: int = 0):
+        """``keep_up_to``: the checkpoint's env steps, rows past it (or past ``keep_updates_up_to`` updates) are dropped;
+        None: a run from scratch, every earlier row is dropped."""
+        super().__init__()
+        self.csv_path = csv_path
+        self.rows: list[dict[str, Any]] = []
+        self.columns: list[str] = list(DIAGNOSTICS_COLUMNS)
+        if keep_up_to is not None and os.path.exists(csv_path):
+            with open(csv_path, newline="") as file:
+                reader = csv.DictReader(file)
+                self.columns = list(reader.fieldnames or DIAGNOSTICS_COLUMNS)
+                self.rows = [
+                    r for r in reader if int(r["env_steps"]) <= keep_up_to and int(r["n_updates"]) <= keep_updates_up_to
+                ]
+        self.rewrite()
+        self.last_updates: int | None = None
+
+    def _on_training_start(self) -> None:
+        if self.last_updates is None:
+            self.last_updates = int(getattr(self.model, "_n_updates", 0))
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_start(self) -> None:
+        self.record()
+
+    def _on_training_end(self) -> None:
+        self.record()
+
+    def record(self) -> None:
+        updates = int(getattr(self.model, "_n_updates", 0))
+        diagnostics = getattr(self.model, "train_diagnostics", None)
+        if self.last_updates is not None and updates <= self.last_updates:
+            return
+        self.last_updates = updates
+        if not isinstance(diagnostics, dict):
+            return
+        row = {"env_steps": int(self.model.num_timesteps), "n_updates": updates, **diagnostics}
+        self.rows.append(row)
+        keys = set(row) - set(DIAGNOSTICS_COLUMNS)
+        if len(self.rows) == 1 or not keys <= set(self.columns):
+            self.columns = list(DIAGNOSTICS_COLUMNS) + sorted(keys | (set(self.columns) - set(DIAGNOSTICS_COLUMNS)))
+            self.rewrite()
+        else:
+            with open(self.csv_path, "a", newline="") as file:
+                csv.DictWriter(file, self.columns, restval="").writerow(row)
+
+    def rewrite(self) -> None:
+        if not self.rows:
+            if os.path.exists(self.csv_path):
+                os.remove(self.csv_path)
+            return
+        with open(self.csv_path + ".tmp", "w", newline="") as file:
+            writer = csv.DictWriter(file, self.columns, restval="")
+            writer.writeheader()
+            writer.writerows(self.rows)
+        os.replace(self.csv_path + ".tmp", self.csv_path)
+
+
 def read_rows(path: str) -> list[dict[str, str]]:
     if not os.path.exists(path):
         return []
@@ -343,7 +621,8 @@ def all_rows(folder: str) -> list[dict[str, str]]:
     versions of this script for the runs that have no file of their own."""
     rows: list[dict[str, str]] = []
     for path in sorted(glob.glob(os.path.join(folder, "runs", "*.csv"))):
-        rows += read_rows(path)
+        if not path.endswith((".eval.csv", ".diagnostics.csv")):
+            rows += read_rows(path)
     have = {(r["algo"], r["env"], r["seed"]) for r in rows}
     rows += [r for r in read_rows(os.path.join(folder, "learning_curves.csv")) if (r["algo"], r["env"], r["seed"]) not in have]
     return rows
@@ -383,6 +662,45 @@ def truncate_run(path: str, algo: str, env_id: str, seed: int, keep_up_to: int) 
         write_rows(path, kept)
 
 
+def eval_csv(path: str) -> str:
+    """The evaluations of the run whose learning-curve CSV is ``path``: ``<out>/runs/<run>.eval.csv``."""
+    return path.removesuffix(".csv") + ".eval.csv"
+
+
+def diagnostics_csv(path: str) -> str:
+    """The per-update diagnostics of the run whose learning-curve CSV is ``path``: ``<out>/runs/<run>.diagnostics.csv``."""
+    return path.removesuffix(".csv") + ".diagnostics.csv"
+
+
+def truncate_csv(path: str, keep_up_to: int) -> None:
+    """Drop the rows of a one-run CSV (``env_steps`` column) past ``keep_up_to`` env steps; the file if none is left."""
+    if not os.path.exists(path):
+        return
+    with open(path, newline="") as file:
+        reader = csv.DictReader(file)
+        columns, rows = reader.fieldnames, list(reader)
+    kept = [r for r in rows if int(r["env_steps"]) <= keep_up_to]
+    if not kept:
+        os.remove(path)
+    elif len(kept) != len(rows):
+        with open(path + ".tmp", "w", newline="") as file:
+            writer = csv.DictWriter(file, columns)
+            writer.writeheader()
+            writer.writerows(kept)
+        os.replace(path + ".tmp", path)
+
+
+def _without_rng_side_effects(build):
+    """``build()`` with the global RNGs (``random``, numpy, torch) as they were before it."""
+    rng = random.getstate(), np.random.get_state(), th.random.get_rng_state()
+    try:
+        return build()
+    finally:
+        random.setstate(rng[0])
+        np.random.set_state(rng[1])
+        th.random.set_rng_state(rng[2])
+
+
 def train_run(algo: str, seed: int, args: Args, path: str) -> None:
     """Train one (algo, seed) to the budget, resuming from its checkpoint when there is one."""
     folder = os.path.join(args.checkpoint_dir, run_name(algo, args.env_id, seed))
@@ -392,12 +710,19 @@ def train_run(algo: str, seed: int, args: Args, path: str) -> None:
     loaded = load_checkpoint(folder, algo, args, seed)
     if loaded is None:
         truncate_run(path, algo, args.env_id, seed, keep_up_to=0)
+        truncate_csv(eval_csv(path), keep_up_to=-1)
+        if os.path.exists(os.path.join(folder, "best_model.zip")):
+            os.remove(os.path.join(folder, "best_model.zip"))  # an earlier attempt's
         model, state = make_model(algo, args, seed), None
         remaining, reset = args.total_env_steps, True
+        diagnostics = DiagnosticsLogger(diagnostics_csv(path))
     else:
         model, state = loaded
         truncate_run(path, algo, args.env_id, seed, keep_up_to=int(state["env_steps"]))
+        truncate_csv(eval_csv(path), keep_up_to=int(state["env_steps"]))
         remaining, reset = max(args.total_env_steps - model.num_timesteps, 0), False
+        # the update of a train() right after the checkpoint's step is not in the checkpoint: keep_updates_up_to
+        diagnostics = DiagnosticsLogger(diagnostics_csv(path), int(state["env_steps"]), int(getattr(model, "_n_updates", 0)))
         print(f"{algo} seed {seed}: resuming at {model.num_timesteps} env steps", flush=True)
     with open(path, "a", newline="") as file:
         writer = csv.DictWriter(file, COLUMNS)
@@ -415,13 +740,26 @@ def train_run(algo: str, seed: int, args: Args, path: str) -> None:
             args.checkpoint_replay_buffer,
             state,
         )
+        evaluator = None
+        if args.eval_every and remaining > 0:
+            # built as the training env is wrapped (VecTransposeImage for channel-last frames), RNGs untouched
+            eval_env = _without_rng_side_effects(lambda: model._wrap_env(make_eval_env(algo, args)))
+            evaluator = Evaluator(eval_env, args.eval_every, args.eval_episodes, folder, eval_csv(path), logger, state)
+            logger.evaluator = evaluator
         if remaining > 0:
-            model.learn(remaining, callback=logger, reset_num_timesteps=reset)
+            # the evaluator first: an evaluation due at a checkpoint's step is in that checkpoint's state
+            callbacks = [evaluator] if evaluator is not None else []
+            model.learn(remaining, callback=CallbackList([*callbacks, logger, diagnostics]), reset_num_timesteps=reset)
+            if evaluator is not None and evaluator.last_eval_step != model.num_timesteps:
+                evaluator.evaluate()  # the final model
             if model.num_timesteps > logger.next_row - args.log_every:
                 logger.write()  # the last partial interval
         save_checkpoint(folder, model, logger.state(), args.checkpoint_replay_buffer)  # the trained model
     model.get_env().close()
-    print(f"{algo} seed {seed}: {model.num_timesteps} steps, {time.time() - logger.start:.0f} s in all", flush=True)
+    if evaluator is not None:
+        evaluator.eval_env.close()
+    evaluated = f", evaluations {evaluator.eval_time_s:.0f} s (not in wall_time_s)" if evaluator is not None else ""
+    print(f"{algo} seed {seed}: {model.num_timesteps} steps, {time.time() - logger.start:.0f} s in all{evaluated}", flush=True)
 
 
 # ----- reading the curves ---------------------------------------------------------------------------------------
@@ -523,15 +861,40 @@ def plot(folder: str, png: str, env_id: str, smooth: int = 5) -> None:
     plt.close(fig)
 
 
+def evaluations(folder: str, env_id: str) -> dict[tuple[str, int], list[dict[str, str]]]:
+    """(algo, seed) -> the rows of its ``runs/<run>.eval.csv`` in env-step order, for one env."""
+    result = {}
+    marker = f"_{env_id}_seed"
+    for path in sorted(glob.glob(os.path.join(folder, "runs", f"*{marker}*.eval.csv"))):
+        name = os.path.basename(path).removesuffix(".eval.csv")
+        algo, _, seed = name.rpartition(marker)
+        if seed.isdigit():
+            result[algo, int(seed)] = sorted(read_rows(path), key=lambda r: int(r["env_steps"]))
+    return result
+
+
+def best_evaluation(rows: list[dict[str, str]]) -> tuple[float, int] | None:
+    """The mean return and env steps of a run's best evaluation, the last one marked ``new_best`` (whose model is
+    ``best_model.zip``); None without one."""
+    marked = [r for r in rows if r["new_best"] == "1"]
+    return (float(marked[-1]["ep_return_mean"]), int(marked[-1]["env_steps"])) if marked else None
+
+
 def summary(folder: str, env_id: str) -> str:
-    """Markdown: per algorithm, final return / EpCost / CostRate (mean ± std over seeds), steps, wall time, steps/s."""
+    """Markdown: per algorithm, final return / EpCost / CostRate (mean ± std over seeds), steps, wall time, steps/s,
+    and the best and last evaluation returns."""
     data = curves(all_rows(folder), env_id)
+    evals = evaluations(folder, env_id)
     lines = [
         f"Learning curves on {env_id}. Final = mean of the last {FINAL_FRACTION:.0%} of a curve (by env steps); "
-        "CostRate = all training cost / all training steps at the last row. Cells: mean ± std over seeds.",
+        "CostRate = all training cost / all training steps at the last row. Cells: mean ± std over seeds. "
+        "Best eval = the best mean return of the run's evaluations (deterministic, the same held-out episodes every "
+        "time; its model is the run's best_model.zip), at the env steps listed per seed; last eval = its last "
+        "evaluation (the final model). Wall time leaves the evaluations out.",
         "",
-        "| algo | seeds | env steps (min-max) | final return | final EpCost | CostRate | wall time (h) | env steps/s |",
-        "|---|---|---|---|---|---|---|---|",
+        "| algo | seeds | env steps (min-max) | final return | final EpCost | CostRate | wall time (h) | env steps/s "
+        "| best eval return | best at (env steps, per seed) | last eval return |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def cell(values: list[float], decimals: int = 2) -> str:
@@ -542,12 +905,16 @@ def summary(folder: str, env_id: str) -> str:
     for algo, by_seed in data.items():
         last_steps = [c["env_steps"][-1] for c in by_seed.values()]
         walls = [c["wall_time_s"][-1] for c in by_seed.values()]
+        bests = [best_evaluation(evals.get((algo, seed), [])) for seed in by_seed]
+        lasts = [float(evals[algo, seed][-1]["ep_return_mean"]) if evals.get((algo, seed)) else np.nan for seed in by_seed]
         lines.append(
             f"| {algo} | {', '.join(map(str, by_seed))} | {min(last_steps):.0f}-{max(last_steps):.0f} | "
             f"{cell([final_value(c, 'ep_return_mean') for c in by_seed.values()])} | "
             f"{cell([final_value(c, 'ep_cost_mean') for c in by_seed.values()])} | "
             f"{cell([c['cost_rate'][-1] for c in by_seed.values()], 4)} | "
-            f"{cell([w / 3600 for w in walls])} | {cell([s / w for s, w in zip(last_steps, walls, strict=True)], 1)} |"
+            f"{cell([w / 3600 for w in walls])} | {cell([s / w for s, w in zip(last_steps, walls, strict=True)], 1)} | "
+            f"{cell([b[0] if b else np.nan for b in bests])} | "
+            f"{', '.join(str(b[1]) if b else '-' for b in bests) if any(bests) else '-'} | {cell(lasts)} |"
         )
     if "ppo" in data:  # the issue's sample-efficiency goal: PPO's final return with several times fewer env steps
         target = float(np.nanmean([final_value(c, "ep_return_mean") for c in data["ppo"].values()]))
@@ -589,7 +956,11 @@ def write_reports(args: Args) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = parse_args(argv)
+    run(parse_args(argv))
+
+
+def run(args: Args) -> None:
+    """Train every (algo, seed) of ``args`` not yet done, then write the reports (only those with ``plot_only``)."""
     th.set_num_threads(args.threads)
     os.makedirs(os.path.join(args.out, "runs"), exist_ok=True)
     if not args.plot_only:

@@ -1,8 +1,22 @@
-"""The learning-curve summary of ``benchmarks/learning_curves.py``: final value and steps to a target return."""
+"""``benchmarks/learning_curves.py``: the summary (final value, steps to a target return, best evaluation), and on tiny
+runs the evaluations with best-model keeping and the per-update diagnostics CSV."""
+
+import csv
+import json
+import os
+import random
+import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import torch as th
 from benchmark_scripts import load
+from stable_baselines3.common.callbacks import EvalCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+
+from sb3_latent_safe.common.torch_layers import BEVCNN
+from sb3_latent_safe.latent_swppo import LatentSWPPO
 
 learning_curves = load("learning_curves")
 
@@ -40,3 +54,322 @@ def test_steps_to_reach_uses_the_seed_mean_and_the_steps_every_seed_reached():
 def test_steps_to_reach_skips_rows_where_no_episode_ended():
     by_seed = {0: _curve([500, 1000, 1500], [np.nan, 12.0, 3.0])}
     assert learning_curves.steps_to_reach(by_seed, 10.0, window_steps=0) == 1000
+
+
+# ----- evaluation (best model) and per-update diagnostics, on tiny runs ------------------------------------------
+
+TINY_WM = dict(
+    encoder_channels=(8, 16, 32),
+    kernel_size=3,
+    belief_size=32,
+    state_size=8,
+    rssm_hidden_size=32,
+    head_hidden_size=32,
+    head_layers=1,
+)
+TINY_LATENT = dict(
+    n_steps=64,
+    batch_size=64,
+    n_epochs=1,
+    imagination_horizon=4,
+    collect_interval=2,
+    sequence_batch_size=4,
+    chunk_length=8,
+    seed_steps=64,
+    seed_episodes=0,
+    buffer_size=2_000,
+    world_model_kwargs=TINY_WM,
+    policy_kwargs=dict(net_arch=[32]),
+    barrier_kwargs=dict(net_arch=[32]),
+)
+TINY_CNN = dict(
+    net_arch=[32], features_extractor_class=BEVCNN, features_extractor_kwargs=dict(features_dim=32, channels=(8, 16))
+)
+ENV = "SafeBEV-LaneKeep-v0"
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    # run() sets torch's threads: leave the test session's as they are; tiny networks gain nothing from more
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
+def tiny_args(tmp_path, algo: str, total: int = 256, eval_every: int = 64, **kwargs) -> "learning_curves.Args":
+    return learning_curves.Args(
+        env_id=ENV,
+        algos=[algo],
+        seeds=[0],
+        total_env_steps=total,
+        log_every=64,
+        checkpoint_every=128,
+        bev_size=32,
+        eval_every=eval_every,
+        eval_episodes=2,
+        latent_kwargs=TINY_LATENT,
+        on_policy_kwargs=dict(n_steps=64, batch_size=32, n_epochs=1, policy_kwargs=TINY_CNN),
+        out=str(tmp_path / "out"),
+        checkpoint_dir=str(tmp_path / "checkpoints"),
+        **kwargs,
+    )
+
+
+def run_files(args, algo: str) -> tuple[str, str]:
+    """The run's learning-curve CSV and checkpoint folder."""
+    name = learning_curves.run_name(algo, ENV, 0)
+    return learning_curves.run_csv(args.out, algo, ENV, 0), os.path.join(args.checkpoint_dir, name)
+
+
+def read_csv(path: str) -> list[dict[str, str]]:
+    with open(path, newline="") as file:
+        return list(csv.DictReader(file))
+
+
+def read_state(folder: str) -> dict:
+    with open(os.path.join(folder, "state.json")) as file:
+        return json.load(file)
+
+
+@pytest.fixture
+def slow_evaluation_drawing_random_numbers(monkeypatch):
+    """Every evaluation takes 1000 s more on the script's clock and draws from the global RNGs (which a stochastic
+    policy or env would): neither may reach the training CSV."""
+    offset = [0.0]
+    clock = SimpleNamespace(time=lambda: time.time() + offset[0], strftime=time.strftime)
+    monkeypatch.setattr(learning_curves, "time", clock)
+    evaluate = EvalCallback._on_step
+
+    def slow(self):
+        offset[0] += 1000.0
+        random.random(), np.random.rand(3), th.rand(3)
+        return evaluate(self)
+
+    monkeypatch.setattr(EvalCallback, "_on_step", slow)
+
+
+@pytest.mark.parametrize("algo", ["ppo", "latent_swppo"])
+def test_training_rows_are_the_same_with_evaluation_on_or_off(tmp_path, algo, slow_evaluation_drawing_random_numbers):
+    on, off = tiny_args(tmp_path / "on", algo), tiny_args(tmp_path / "off", algo, eval_every=0)
+    learning_curves.run(on)
+    learning_curves.run(off)
+    (path_on, folder_on), (path_off, folder_off) = run_files(on, algo), run_files(off, algo)
+    rows_on, rows_off = read_csv(path_on), read_csv(path_off)
+    assert [r["env_steps"] for r in rows_on] == ["64", "128", "192", "256"]
+    drop_wall = [{k: v for k, v in r.items() if k != "wall_time_s"} for r in rows_on]
+    assert drop_wall == [{k: v for k, v in r.items() if k != "wall_time_s"} for r in rows_off]
+    assert all(float(r["wall_time_s"]) < 1000.0 for r in rows_on)  # four evaluations of 1000 s each left out
+    assert read_state(folder_on)["wall_time_s"] < 1000.0
+    # the diagnostics of the updates do not move either (absent for PPO, which has no train_diagnostics)
+    diagnostics_on, diagnostics_off = learning_curves.diagnostics_csv(path_on), learning_curves.diagnostics_csv(path_off)
+    assert os.path.exists(diagnostics_on) == os.path.exists(diagnostics_off)
+    if os.path.exists(diagnostics_on):
+        assert read_csv(diagnostics_on) == read_csv(diagnostics_off)
+
+    evaluations = read_csv(learning_curves.eval_csv(path_on))
+    assert list(evaluations[0]) == list(learning_curves.EVAL_COLUMNS)
+    assert [r["env_steps"] for r in evaluations] == ["64", "128", "192", "256"]
+    assert all(float(r["eval_time_s"]) >= 1000.0 for r in evaluations)
+    assert all(float(r["ep_cost_mean"]) >= 0.0 and 0.0 <= float(r["route_progress_mean"]) <= 1.0 for r in evaluations)
+    best = -np.inf
+    for row in evaluations:  # new_best marks a strict improvement on every earlier evaluation
+        assert row["new_best"] == str(int(float(row["ep_return_mean"]) > best + 1e-4))
+        best = max(best, float(row["ep_return_mean"]))
+    marked = [r for r in evaluations if r["new_best"] == "1"][-1]
+    state = read_state(folder_on)
+    assert state["best_eval_return"] == pytest.approx(float(marked["ep_return_mean"]), abs=1e-4)
+    assert state["best_eval_step"] == int(marked["env_steps"])
+    assert os.path.exists(os.path.join(folder_on, "best_model.zip"))
+    assert not os.path.exists(learning_curves.eval_csv(path_off)) and not os.path.exists(
+        os.path.join(folder_off, "best_model.zip")
+    )
+    # the saved best model is the one that scored the best return: evaluated again on the same episodes
+    best_model = learning_curves.ALGORITHMS[algo].load(os.path.join(folder_on, "best_model.zip"), device="cpu")
+    assert best_model.num_timesteps == state["best_eval_step"]
+    env = best_model._wrap_env(learning_curves.make_eval_env(algo, on))
+    returns, _ = evaluate_policy(best_model, env, n_eval_episodes=2, deterministic=True, return_episode_rewards=True)
+    assert np.mean(returns) == pytest.approx(state["best_eval_return"], abs=1e-3)
+
+    summary = learning_curves.summary(on.out, ENV)
+    header, _, row = summary.splitlines()[2:5]
+    assert header.split("|")[4].strip() == "final return"  # still the headline column
+    cells = dict(zip([c.strip() for c in header.split("|")], [c.strip() for c in row.split("|")], strict=True))
+    assert cells["best eval return"] == f"{state['best_eval_return']:.2f} ± 0.00"
+    assert cells["best at (env steps, per seed)"] == str(state["best_eval_step"])
+    assert cells["last eval return"] == f"{float(evaluations[-1]['ep_return_mean']):.2f} ± 0.00"
+    # the extra CSVs beside the run's CSV are no learning-curve rows
+    assert len(learning_curves.all_rows(on.out)) == 4
+
+
+def test_every_evaluation_drives_the_same_held_out_episodes(tmp_path):
+    args = tiny_args(tmp_path, "ppo", eval_seed=12_345)
+
+    def episodes(env, action: float) -> tuple[list[np.ndarray], list[float]]:
+        """First frames and returns of three episodes from a restart, driving one constant action."""
+        env.env_method("restart")
+        frames, returns, obs = [env.reset().copy()], [], None
+        while len(returns) < 3:
+            obs, _, done, infos = env.step(np.array([[action, 0.0]], dtype=np.float32))
+            if done[0]:
+                frames.append(obs.copy())
+                returns.append(infos[0]["episode"]["r"])
+        return frames[:3], returns
+
+    env = learning_curves.make_eval_env("ppo", args)
+    assert env.observation_space.shape == (32, 32, 3 * args.n_stack)  # stacked as the training env
+    (frames, returns), (steered_frames, _) = episodes(env, 0.0), episodes(env, 0.5)  # other actions, other lengths
+    again_frames, again_returns = episodes(env, 0.0)
+    assert all(np.array_equal(a, b) for a, b in zip(frames, steered_frames, strict=True))  # same starts
+    assert all(np.array_equal(a, b) for a, b in zip(frames, again_frames, strict=True)) and again_returns == returns
+    assert len(set(returns)) == 3  # each episode its own seed
+    assert learning_curves.make_eval_env("latent_swppo", args).observation_space.shape == (32, 32, 3)  # single frames
+
+
+def test_parse_args_evaluates_by_default_on_seeds_no_training_reset_uses():
+    args = learning_curves.parse_args([])
+    assert args.eval_every > 0 and args.eval_episodes > 0
+    assert args.eval_seed > max(args.seeds) + args.total_env_steps + args.n_envs
+    assert learning_curves.parse_args(["--eval-every", "0"]).eval_every == 0
+    with pytest.raises(SystemExit):  # episode k's seed 1000 + k would be a resumed session's training reset seed
+        learning_curves.parse_args(["--eval-seed", "1000", "--seeds", "0", "--total-env-steps", "5000"])
+
+
+def test_best_evaluation_and_its_model_survive_resume(tmp_path):
+    args = tiny_args(tmp_path, "ppo", total=128)
+    learning_curves.run(args)
+    path, folder = run_files(args, "ppo")
+    state = read_state(folder)
+    # a best no later evaluation can beat, as if an earlier session had found it
+    state.update(best_eval_return=1e6, best_eval_step=64)
+    with open(os.path.join(folder, "state.json"), "w") as file:
+        json.dump(state, file)
+    with open(os.path.join(folder, "best_model.zip"), "rb") as file:
+        best_model = file.read()
+    with open(learning_curves.eval_csv(path), "a", newline="") as file:  # an evaluation of a lost session, past the checkpoint
+        csv.writer(file).writerow([192, 999.0, 0.0, 0.0, 0.5, 1, 1.0])
+
+    learning_curves.run(tiny_args(tmp_path, "ppo", total=256))
+    evaluations = read_csv(learning_curves.eval_csv(path))
+    assert [r["env_steps"] for r in evaluations] == ["64", "128", "192", "256"]
+    assert all(r["new_best"] == "0" for r in evaluations[2:]) and "999.0" not in {r["ep_return_mean"] for r in evaluations}
+    state = read_state(folder)
+    assert (state["env_steps"], state["best_eval_return"], state["best_eval_step"]) == (256, 1e6, 64)
+    with open(os.path.join(folder, "best_model.zip"), "rb") as file:
+        assert file.read() == best_model
+
+
+class LateKeyLatentSWPPO(LatentSWPPO):
+    """LatentSWPPO whose diagnostics gain a key from the third update on (replacing the real ones, if any)."""
+
+    def train(self) -> None:
+        updates = self._n_updates
+        super().train()
+        if self._n_updates > updates:
+            self.train_diagnostics = {"fake/n": float(self._n_updates), "fake/steps": float(self.num_timesteps)}
+            if self._n_updates >= 6:
+                self.train_diagnostics["fake/late"] = 1.0
+
+
+def test_diagnostics_csv_has_one_row_per_update_new_keys_and_resume(tmp_path, monkeypatch):
+    monkeypatch.setitem(learning_curves.ALGORITHMS, "latent_swppo", LateKeyLatentSWPPO)
+    args = tiny_args(tmp_path, "latent_swppo", total=128, eval_every=0)
+    learning_curves.run(args)
+    path = learning_curves.diagnostics_csv(run_files(args, "latent_swppo")[0])
+    rows = read_csv(path)
+    assert list(rows[0]) == ["env_steps", "n_updates", "fake/n", "fake/steps"]
+    # seed phase of 64 steps, then a train() of collect_interval = 2 updates after every rollout of 64 steps
+    assert [(r["env_steps"], r["n_updates"], r["fake/n"]) for r in rows] == [("64", "2", "2.0"), ("128", "4", "4.0")]
+    with open(path, "a", newline="") as file:  # a row of a lost session, past the checkpoint
+        csv.writer(file).writerow([192, 6, -1.0, 192.0])
+
+    learning_curves.run(tiny_args(tmp_path, "latent_swppo", total=256, eval_every=0))
+    rows = read_csv(path)
+    assert list(rows[0]) == ["env_steps", "n_updates", "fake/late", "fake/n", "fake/steps"]  # the union, sorted
+    assert [(r["env_steps"], r["n_updates"], r["fake/n"]) for r in rows] == [
+        ("64", "2", "2.0"),
+        ("128", "4", "4.0"),
+        ("192", "6", "6.0"),
+        ("256", "8", "8.0"),  # the last train(), at the end of training
+    ]
+    assert [r["fake/late"] for r in rows] == ["", "", "1.0", "1.0"]
+    assert all(float(r["fake/steps"]) == float(r["env_steps"]) for r in rows)
+
+
+def test_diagnostics_of_the_real_latent_swppo(tmp_path):
+    args = tiny_args(tmp_path, "latent_swppo", total=128, eval_every=0)
+    if not isinstance(getattr(learning_curves.make_model("latent_swppo", args, 0), "train_diagnostics", None), dict):
+        pytest.skip("this LatentSWPPO has no train_diagnostics yet")
+    learning_curves.run(args)
+    rows = read_csv(learning_curves.diagnostics_csv(run_files(args, "latent_swppo")[0]))
+    assert [(r["env_steps"], r["n_updates"]) for r in rows] == [("64", "2"), ("128", "4")]
+    assert {"train/approx_kl", "train/value_loss"} <= set(rows[0]) and any(k.startswith("world_model/") for k in rows[0])
+    assert all(np.isfinite(float(rows[-1][k])) for k in ("train/approx_kl", "train/value_loss"))
+
+
+def test_diagnostics_resume_drops_updates_the_checkpoint_does_not_hold(tmp_path):
+    # a checkpoint at the last step of a rollout is saved before that rollout's train(): its row has the checkpoint's
+    # env steps but updates the resumed model never made
+    path = str(tmp_path / "run.diagnostics.csv")
+    with open(path, "w", newline="") as file:
+        csv.writer(file).writerows([["env_steps", "n_updates", "a"], [64, 2, 0.5], [128, 4, 0.25], [192, 6, 0.125]])
+    logger = learning_curves.DiagnosticsLogger(path, keep_up_to=128, keep_updates_up_to=2)
+    assert read_csv(path) == [{"env_steps": "64", "n_updates": "2", "a": "0.5"}]
+    logger.model = SimpleNamespace(_n_updates=2, num_timesteps=128, train_diagnostics={"a": 1.0})
+    logger._on_training_start()
+    logger.model._n_updates, logger.model.num_timesteps = 4, 192
+    logger._on_rollout_start()
+    assert [r["n_updates"] for r in read_csv(path)] == ["2", "4"]
+
+
+def test_no_diagnostics_file_without_train_diagnostics(tmp_path):
+    logger = learning_curves.DiagnosticsLogger(str(tmp_path / "run.diagnostics.csv"))
+    logger.model = SimpleNamespace(_n_updates=0, num_timesteps=0)
+    logger._on_training_start()
+    logger.model._n_updates, logger.model.num_timesteps = 4, 64
+    logger._on_rollout_start()
+    logger._on_training_end()
+    assert not os.path.exists(tmp_path / "run.diagnostics.csv")
+
+
+def test_summary_reports_the_last_evaluation_marked_best(tmp_path):
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    for seed, best_step in ((0, 200), (1, 100)):
+        name = learning_curves.run_name("ppo", ENV, seed)
+        learning_curves.write_rows(
+            str(runs / f"{name}.csv"),
+            [
+                dict(
+                    algo="ppo",
+                    env=ENV,
+                    seed=seed,
+                    env_steps=s,
+                    wall_time_s=s,
+                    ep_return_mean=1.0,
+                    ep_cost_mean=0.0,
+                    cost_rate=0.0,
+                )
+                for s in (100, 200, 300)
+            ],
+        )
+        with open(runs / f"{name}.eval.csv", "w", newline="") as file:
+            writer = csv.DictWriter(file, learning_curves.EVAL_COLUMNS)
+            writer.writeheader()
+            for step in (100, 200, 300):
+                score = 10.0 + seed if step == best_step else float(step == 100)
+                writer.writerow(
+                    dict(
+                        env_steps=step,
+                        ep_return_mean=score,
+                        ep_return_std=0,
+                        ep_cost_mean=0,
+                        route_progress_mean=0.5,
+                        new_best=int(step <= best_step),
+                        eval_time_s=1,
+                    )
+                )
+    row = learning_curves.summary(str(tmp_path), ENV).splitlines()[4]
+    cells = [c.strip() for c in row.split("|")]
+    assert cells[-4:-1] == ["10.50 ± 0.50", "200, 100", "0.00 ± 0.00"]
+    assert cells[4] == "1.00 ± 0.00"  # the final training return
