@@ -9,6 +9,12 @@ from the ego's lane with seeded choices at branches (:func:`~sb3_latent_safe.env
 Limits: the stock env's own ``step`` is replaced by ours, so per-step extras of a stock ``step`` do not run,
 except traffic spawning of envs that have ``_spawn_vehicle``/``_clear_vehicles`` (``intersection-v0``).
 The ``observation`` and ``action`` entries of a registered env's configuration are ignored (ours replace them).
+
+Stock envs on which no route can be followed are refused with a ``ValueError`` naming the env and the reason
+(:data:`UNSUPPORTED`: the parking envs and ``lane-keeping-v0``). Roads with tight curves (roundabouts, racetracks,
+the U-turn) get the steering range and route tolerance of our scenario on the same road (:data:`ROAD_DEFAULTS`):
+with the default 0.15 rad the ego cannot turn as tightly as the lanes do and leaves the route in the first curve.
+``tests/test_envs_stock.py`` drives every id the installed highway-env registers with the scripted driver.
 """
 
 from __future__ import annotations
@@ -19,9 +25,36 @@ from typing import Any
 import gymnasium as gym
 from gymnasium.envs.registration import load_env_creator
 from highway_env.envs.common.abstract import AbstractEnv
+from highway_env.envs.lane_keeping_env import LaneKeepingEnv
+from highway_env.envs.parking_env import ParkingEnv
+from highway_env.envs.racetrack_env import RacetrackEnv
+from highway_env.envs.roundabout_env import RoundaboutEnv
+from highway_env.envs.u_turn_env import UTurnEnv
 
 from sb3_latent_safe.envs.safe_driving import _OWNED_KEYS, SafeDrivingMixin
-from sb3_latent_safe.envs.scenarios import _TrafficObeysLimits
+from sb3_latent_safe.envs.scenarios import SafeRacetrackEnv, SafeRoundaboutEnv, _TrafficObeysLimits
+
+#: stock env classes (and their subclasses) on which no route can be followed, with the reason
+UNSUPPORTED: dict[type, str] = {
+    ParkingEnv: (
+        "it is a goal-conditioned parking task (reach a parking spot), with no road to drive along: every step leaves "
+        "the route, so every episode ends at its first step with cost 1"
+    ),
+    LaneKeepingEnv: (
+        "its ego is a steering-only bicycle model that starts off its lane, so every episode ends off route at its "
+        "first step (its constructor takes no render_mode either); SafeBEV-LaneKeep-v0 is this project's "
+        "lane-keeping scenario"
+    ),
+}
+
+_CURVE_KEYS = ("steering_range", "reward_d_max")
+#: default configuration of stock envs on roads with tight curves (the user's and the registered config win):
+#: the steering range and route tolerance of our scenario on that road; the U-turn takes the racetrack's
+ROAD_DEFAULTS: dict[type, dict] = {
+    RoundaboutEnv: {key: SafeRoundaboutEnv.scenario_config()[key] for key in _CURVE_KEYS},
+    RacetrackEnv: {key: SafeRacetrackEnv.scenario_config()[key] for key in _CURVE_KEYS},
+    UTurnEnv: {"steering_range": SafeRacetrackEnv.scenario_config()["steering_range"]},
+}
 
 
 class _SpawnLikeStockStep:
@@ -61,7 +94,18 @@ def make_safe_highway_env(env: str | type, config: dict | None = None, render_mo
         base_config = {k: v for k, v in dict(spec.kwargs.get("config") or {}).items() if k not in _OWNED_KEYS}
     else:
         base = env
+    name = repr(env_id) if env_id is not None else getattr(base, "__name__", repr(base))
+    for unsupported, reason in UNSUPPORTED.items():
+        if isinstance(base, type) and issubclass(base, unsupported):
+            raise ValueError(
+                f"make_safe_highway_env does not support {name} ({base.__name__}): {reason}. Use a highway-env env "
+                f"whose ego drives along roads (highway, merge, exit, intersection, roundabout, racetrack, two-way, "
+                f"u-turn) or a SafeBEV-* id"
+            )
+    road_defaults = next(
+        (defaults for road, defaults in ROAD_DEFAULTS.items() if isinstance(base, type) and issubclass(base, road)), {}
+    )
     cls = safe_env_class(base)
-    instance = cls(config={**base_config, **(config or {})}, render_mode=render_mode, **kwargs)
+    instance = cls(config={**road_defaults, **base_config, **(config or {})}, render_mode=render_mode, **kwargs)
     instance.scenario_id = env_id or base.__name__
     return instance
