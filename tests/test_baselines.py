@@ -1,6 +1,10 @@
 """Baselines and ablations: PPOLagrangian, RoachPPO, SWPPO (runs, save/load, their special behaviour, arguments)."""
 
+import json
 import os
+import pathlib
+import warnings
+import zipfile
 
 import gymnasium as gym
 import numpy as np
@@ -442,23 +446,73 @@ def test_swppo_barrier_separates_labels_and_penalises_unsafe_transitions():
     assert last["safety/unsafe_violation_rate"] < 0.2 and last["safety/safe_violation_rate"] < 0.2
 
 
-def test_swppo_penalty_enters_the_rewards_and_advantages():
-    model = SWPPO("MlpPolicy", DummyVecEnv([lambda: CostMonitor(ActionShowsEnv())]), seed=0, barrier_coef=3.0, **TOY)
-    model.learn(40)  # one rollout, one update
+def assert_penalised_rewards(model, coef: float, n_steps: int) -> None:
+    """After one rollout of ActionShowsEnv (one env, 10-step episodes): reward = a_0 - coef * violation, row by row."""
     buffer = model.rollout_buffer
     z, z_next, _, known = model._transitions()
     assert known.all()  # truncations keep their terminal observation
     with th.no_grad():
         b, b_next = model.policy.barrier(z), model.policy.barrier(z_next)
     # get() flattened the arrays after the penalty: (T, E) -> (T * E,) with one env keeps the order
-    actions = buffer.actions.reshape(40, -1)[:, 0]
-    expected = np.clip(actions, -1, 1) - 3.0 * th.relu(model.eta - (b_next - (1 - model.alpha) * b)).numpy().reshape(-1)
+    actions = buffer.actions.reshape(n_steps, -1)[:, 0]
+    violation = th.relu(model.eta - (b_next - (1 - model.alpha) * b)).numpy().reshape(-1)
+    assert violation.max() > 0  # else any weight would pass
+    expected = np.clip(actions, -1, 1) - coef * violation
     # rows 9, 19, ... end a truncated episode: SB3 added gamma * V(terminal observation) to their reward
-    inside = np.arange(40) % 10 != 9
+    inside = np.arange(n_steps) % 10 != 9
     np.testing.assert_allclose(buffer.rewards.reshape(-1)[inside], expected[inside], rtol=1e-5, atol=1e-5)
     assert np.all(
         buffer.rewards.reshape(-1) <= np.clip(actions, -1, 1) + 0.99 * np.abs(buffer.values.reshape(-1)).max() + 1e-6
     )
+
+
+def test_swppo_penalty_enters_the_rewards_and_advantages():
+    model = SWPPO("MlpPolicy", DummyVecEnv([lambda: CostMonitor(ActionShowsEnv())]), seed=0, violation_penalty_coef=3.0, **TOY)
+    model.learn(40)  # one rollout, one update
+    assert_penalised_rewards(model, 3.0, 40)
+
+
+# ----- SWPPO's penalty weight: violation_penalty_coef, formerly barrier_coef -----------------------------------------
+
+#: a tiny SWPPO saved by the code of d8cb456 with barrier_coef=3.0 (tests/data/README.md)
+OLD_SWPPO = pathlib.Path(__file__).parent / "data" / "swppo_d8cb456.zip"
+
+
+def saved_data(path) -> dict:
+    with zipfile.ZipFile(path) as archive:
+        return json.loads(archive.read("data"))
+
+
+def test_swppo_checkpoint_from_before_the_rename_keeps_its_penalty_weight(tmp_path):
+    assert saved_data(OLD_SWPPO)["barrier_coef"] == 3.0 and "violation_penalty_coef" not in saved_data(OLD_SWPPO)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)  # the user did nothing wrong: no warning
+        model = SWPPO.load(OLD_SWPPO, env=DummyVecEnv([lambda: CostMonitor(ActionShowsEnv())]), device="cpu")
+    assert model.violation_penalty_coef == 3.0  # not the default 10.0
+    assert "barrier_coef" not in model.__dict__
+    model.learn(16)  # the old file's n_steps: one rollout, one update
+    assert_penalised_rewards(model, 3.0, 16)
+    model.save(tmp_path / "resaved")
+    data = saved_data(tmp_path / "resaved.zip")
+    assert data["violation_penalty_coef"] == 3.0 and "barrier_coef" not in data
+    assert SWPPO.load(tmp_path / "resaved", device="cpu").violation_penalty_coef == 3.0
+
+
+def test_swppo_load_arguments_win_over_an_old_checkpoints_weight():
+    assert SWPPO.load(OLD_SWPPO, device="cpu", violation_penalty_coef=7.0).violation_penalty_coef == 7.0
+    with pytest.warns(DeprecationWarning, match="violation_penalty_coef"):
+        loaded = SWPPO.load(OLD_SWPPO, device="cpu", barrier_coef=5.0)
+    assert loaded.violation_penalty_coef == 5.0 and "barrier_coef" not in loaded.__dict__
+    with pytest.raises(ValueError, match="violation_penalty_coef"):
+        SWPPO.load(OLD_SWPPO, device="cpu", violation_penalty_coef=-1.0)  # checked on load as well
+
+
+def test_swppo_barrier_coef_is_a_deprecated_alias():
+    with pytest.warns(DeprecationWarning, match="violation_penalty_coef"):
+        model = SWPPO("MlpPolicy", ToyCostEnv(), barrier_coef=4.0, **TOY)
+    assert model.violation_penalty_coef == 4.0 and not hasattr(model, "barrier_coef")
+    with pytest.raises(ValueError, match="give only violation_penalty_coef"):
+        SWPPO("MlpPolicy", ToyCostEnv(), barrier_coef=4.0, violation_penalty_coef=5.0, **TOY)
 
 
 def test_swppo_barrier_steers_the_policy_away_from_unsafe_states():
@@ -473,7 +527,7 @@ def test_swppo_barrier_steers_the_policy_away_from_unsafe_states():
         if coef is None:
             model = PPOLagrangian("MlpPolicy", env, cost_limit=1e9, **kwargs)  # the multiplier stays 0: plain PPO
         else:
-            model = SWPPO("MlpPolicy", env, barrier_coef=coef, **kwargs)
+            model = SWPPO("MlpPolicy", env, violation_penalty_coef=coef, **kwargs)
         model.learn(3000)
         obs = env.reset()
         means[name] = float(np.mean(model.predict(obs, deterministic=True)[0][:, 0]))
@@ -497,7 +551,7 @@ def test_swppo_barrier_steers_the_policy_away_from_unsafe_states():
         (RoachPPO, "brake_prior", (0.0, 2.5)),
         (RoachPPO, "acceleration_index", 2),
         (RoachPPO, "steering_index", 0),
-        (SWPPO, "barrier_coef", -1.0),
+        (SWPPO, "violation_penalty_coef", -1.0),
         (SWPPO, "eta", 0.0),
         (SWPPO, "alpha", 1.5),
         (SWPPO, "barrier_epochs", 0),

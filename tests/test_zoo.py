@@ -232,9 +232,10 @@ def test_samplers_keep_safety_parameters_fixed_and_converter_round_trips(name):
         study.tell(trial, 0.0)
 
 
-def test_converter_refuses_a_study_that_tuned_safety():
-    with pytest.raises(ValueError, match=r"\['barrier_coef'\] must not be tuned on reward"):
-        convert_params({"learning_rate": 1e-3, "barrier_coef": 0.0})
+@pytest.mark.parametrize("name", ["barrier_coef", "violation_penalty_coef"])
+def test_converter_refuses_a_study_that_tuned_safety(name):
+    with pytest.raises(ValueError, match=rf"\['{name}'\] must not be tuned on reward"):
+        convert_params({"learning_rate": 1e-3, name: 0.0})
 
 
 # ----- start-up ------------------------------------------------------------------------------------------------------

@@ -3,8 +3,10 @@
 #
 # Keyed by env id; `default:` serves every other id. Found without --conf-file (sb3_latent_safe.zoo).
 # Tuning status: NOT tuned. The PPO part is that of the stock-PPO runs (zoo_hyperparams/ppo.yml); the safety
-# parameters are left at the class defaults (not listed here), and --optimize never samples them
-# (sb3_latent_safe/zoo/samplers.py). frame_stack 4: a model-free policy sees speed only from stacked frames.
+# parameters are the class defaults: violation_penalty_coef (the weight of the barrier-violation penalty in the
+# reward; called barrier_coef before, which is LatentSWPPO's actor-loss weight), eta, alpha. --optimize never
+# samples them (sb3_latent_safe/zoo/samplers.py). frame_stack 4: a model-free policy sees speed only from stacked
+# frames.
 # n_timesteps is a short smoke budget; pass -n for real runs.
 #
 # Episode cost in the logs: CostMonitor outside the zoo's Monitor adds `c` to the episode info,
@@ -21,6 +23,9 @@ default: &swppo_bev
   batch_size: 256
   n_epochs: 4
   learning_rate: 0.0003
+  violation_penalty_coef: 10.0
+  eta: 0.1
+  alpha: 0.2
 
 SafeBEV-Highway-v0: *swppo_bev
 SafeBEV-Roundabout-v0: *swppo_bev

@@ -7,6 +7,8 @@ barrier cannot reach the actor by gradient as it does in LatentSWPPO. Here its v
 of the rollout become a penalty in the reward, and PPO's objective carries it to the policy.
 """
 
+import warnings
+from collections.abc import Sequence
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -19,11 +21,25 @@ from torch import nn
 from sb3_latent_safe.common.barrier import barrier_loss
 from sb3_latent_safe.common.cost_ppo import CostPPO, check_argument
 from sb3_latent_safe.common.cost_rollout_buffer import CostRolloutBuffer
+from sb3_latent_safe.common.persistence import PathLike
 from sb3_latent_safe.swppo.policies import BarrierActorCriticPolicy, CnnPolicy, MlpPolicy
 
 __all__ = ["SWPPO"]
 
 SelfSWPPO = TypeVar("SelfSWPPO", bound="SWPPO")
+
+#: the default of ``violation_penalty_coef``
+DEFAULT_VIOLATION_PENALTY_COEF = 10.0
+
+
+def _renamed_penalty_coef(barrier_coef: float, stacklevel: int) -> float:
+    warnings.warn(
+        "SWPPO's barrier_coef is now called violation_penalty_coef (barrier_coef is LatentSWPPO's actor-loss weight, "
+        "a different quantity); barrier_coef is still accepted for SWPPO but will be removed",
+        DeprecationWarning,
+        stacklevel=stacklevel + 1,
+    )
+    return barrier_coef
 
 
 class SWPPO(CostPPO):
@@ -44,25 +60,30 @@ class SWPPO(CostPPO):
        (only the barrier's weights learn from it, by ``policy.barrier_optimizer``);
     2. **penalty**: with the updated barrier, every transition's violation of the derivative condition
        ``v_t = ReLU(eta - (B(z'_t) - (1 - alpha) B(z_t)))`` is taken from its reward,
-       ``r_t <- r_t - barrier_coef * v_t``, and SB3's GAE is recomputed, so the value function learns the
+       ``r_t <- r_t - violation_penalty_coef * v_t``, and SB3's GAE is recomputed, so the value function learns the
        penalised return and the advantages of actions that lead towards states the barrier scores as unsafe fall;
     3. **PPO**: SB3's PPO update on the penalised advantages (clipped surrogate + ``vf_coef`` value loss -
        ``ent_coef`` entropy).
 
     Step 2 is the model-free counterpart of LatentSWPPO's ``barrier_coef * L_b`` in the actor loss (Eq. 12): the
-    same derivative term, reaching the policy through the return instead of the dynamics. A transition into an
-    unsafe state (``B(z'_t) < 0`` once trained) is penalised by at least ``barrier_coef * eta``.
+    same derivative term, reaching the policy through the return instead of the dynamics. The two weights have
+    different names because they weigh different things (a loss term there, a reward here) and differ in scale. A
+    transition into an unsafe state (``B(z'_t) < 0`` once trained) is penalised by at least
+    ``violation_penalty_coef * eta``.
 
     Takes PPO's arguments (``policy``: ``"MlpPolicy"``, ``"CnnPolicy"`` or a
     :class:`~sb3_latent_safe.swppo.policies.BarrierActorCriticPolicy` subclass; the barrier's layers are set by
     ``policy_kwargs=dict(barrier_kwargs=dict(net_arch=[...]))``) and:
 
-    :param barrier_coef: ``beta``, the weight of the violation penalty in the reward (> 0). Violations are of the
-        order of ``eta``, so ``barrier_coef * eta`` should be comparable to the reward of a step or more
+    :param violation_penalty_coef: the weight of the violation penalty in the reward (> 0). Violations are of the
+        order of ``eta``, so ``violation_penalty_coef * eta`` should be comparable to the reward of a step or more
     :param eta: margin ``eta`` of Eq. 9 (> 0)
     :param alpha: slope of the linear class-K function, in (0, 1]
     :param barrier_epochs: epochs of barrier updates per ``train()`` (>= 1)
     :param barrier_batch_size: transitions per barrier minibatch (>= 2)
+    :param barrier_coef: deprecated name of ``violation_penalty_coef`` (a ``DeprecationWarning``; giving both with
+        different values is a ``ValueError``). A checkpoint saved before the rename loads with its ``barrier_coef``
+        as ``violation_penalty_coef``.
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy, "CnnPolicy": CnnPolicy}
@@ -95,13 +116,21 @@ class SWPPO(CostPPO):
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "auto",
-        barrier_coef: float = 10.0,
+        violation_penalty_coef: float = DEFAULT_VIOLATION_PENALTY_COEF,
         eta: float = 0.1,
         alpha: float = 0.2,
         barrier_epochs: int = 5,
         barrier_batch_size: int = 256,
+        barrier_coef: float | None = None,
         _init_setup_model: bool = True,
     ):
+        if barrier_coef is not None:
+            if violation_penalty_coef not in (DEFAULT_VIOLATION_PENALTY_COEF, barrier_coef):
+                raise ValueError(
+                    f"got violation_penalty_coef={violation_penalty_coef} and its deprecated name barrier_coef="
+                    f"{barrier_coef}: give only violation_penalty_coef"
+                )
+            violation_penalty_coef = _renamed_penalty_coef(barrier_coef, stacklevel=2)
         super().__init__(
             policy,
             env,  # type: ignore[arg-type]
@@ -130,7 +159,7 @@ class SWPPO(CostPPO):
             device=device,
             _init_setup_model=False,
         )
-        self.barrier_coef = barrier_coef
+        self.violation_penalty_coef = violation_penalty_coef
         self.eta = eta
         self.alpha = alpha
         self.barrier_epochs = barrier_epochs
@@ -140,7 +169,10 @@ class SWPPO(CostPPO):
 
     def _check_arguments(self) -> None:
         super()._check_arguments()
-        check_argument(self.barrier_coef > 0.0, f"barrier_coef must be > 0 (use PPO for no barrier), got {self.barrier_coef}")
+        check_argument(
+            self.violation_penalty_coef > 0.0,
+            f"violation_penalty_coef must be > 0 (use PPO for no barrier), got {self.violation_penalty_coef}",
+        )
         check_argument(self.eta > 0.0, f"eta must be > 0 (the margin of Eq. 9), got {self.eta}")
         check_argument(0.0 < self.alpha <= 1.0, f"alpha must be in (0, 1] (the class-K slope of Eq. 7), got {self.alpha}")
         check_argument(
@@ -153,6 +185,10 @@ class SWPPO(CostPPO):
         )
 
     def _setup_model(self) -> None:
+        # SB3's load() builds the model with the defaults, then copies the saved attributes over it: a checkpoint
+        # from before the rename brings its weight as barrier_coef, which nothing reads any more
+        if "barrier_coef" in self.__dict__:
+            self.violation_penalty_coef = self.__dict__.pop("barrier_coef")
         super()._setup_model()
         if not isinstance(self.policy, BarrierActorCriticPolicy):
             raise TypeError(
@@ -235,7 +271,7 @@ class SWPPO(CostPPO):
         with th.no_grad():
             b, b_next = self.policy.barrier(z), self.policy.barrier(z_next)  # (T, E)
             violation = th.relu(self.eta - (b_next - (1.0 - self.alpha) * b)) * mask
-        penalty = self.barrier_coef * violation.cpu().numpy()
+        penalty = self.violation_penalty_coef * violation.cpu().numpy()
         buffer.rewards -= penalty
         with th.no_grad():
             last_values = self.policy.predict_values(obs_as_tensor(self._last_obs, self.device))  # type: ignore[arg-type]
@@ -244,6 +280,41 @@ class SWPPO(CostPPO):
         for name, rows in (("unsafe", known & (buffer.costs > 0)), ("safe", known & (buffer.costs <= 0))):
             if rows.any():  # transitions into states with and without cost
                 logs[f"safety/penalty_{name}_mean"].append(float(penalty[rows].mean()))
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfSWPPO],
+        path: PathLike,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        restore_rng_state: bool | Sequence[str] = True,
+        **kwargs: Any,
+    ) -> SelfSWPPO:
+        """
+        As :meth:`PersistenceMixin.load <sb3_latent_safe.common.persistence.PersistenceMixin.load>`; a
+        ``violation_penalty_coef`` given here also wins over the ``barrier_coef`` of a checkpoint saved before the
+        rename, and ``barrier_coef=`` is accepted for it with a ``DeprecationWarning``.
+        """
+        if "barrier_coef" in kwargs:
+            renamed = _renamed_penalty_coef(kwargs.pop("barrier_coef"), stacklevel=2)
+            kwargs.setdefault("violation_penalty_coef", renamed)
+        if "violation_penalty_coef" in kwargs:
+            # SB3 applies the keyword arguments after the saved attributes: this one then replaces an old file's
+            # barrier_coef too, which _setup_model turns into violation_penalty_coef
+            kwargs["barrier_coef"] = kwargs["violation_penalty_coef"]
+        return super().load(  # type: ignore[misc]
+            path,
+            env=env,
+            device=device,
+            custom_objects=custom_objects,
+            print_system_info=print_system_info,
+            force_reset=force_reset,
+            restore_rng_state=restore_rng_state,
+            **kwargs,
+        )
 
     def learn(
         self: SelfSWPPO,

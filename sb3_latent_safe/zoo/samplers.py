@@ -27,10 +27,11 @@ from sb3_latent_safe.zoo.callbacks import set_current_trial
 
 __all__ = ["SAFETY_PARAMETERS", "convert_params", "make_converter", "make_sampler", "sample_params"]
 
-#: never sampled: the barrier (Eq. 9, 12), the cost labels and the CMDP budget/multiplier
+#: never sampled: the barrier (Eq. 9, 12; SWPPO's reward penalty), the cost labels and the CMDP budget/multiplier
 SAFETY_PARAMETERS = frozenset(
     {
         "barrier_coef",
+        "violation_penalty_coef",
         "eta",
         "alpha",
         "unsafe_threshold",
