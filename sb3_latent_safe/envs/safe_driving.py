@@ -11,7 +11,7 @@ while; scenarios with tight curves raise it.
 
 Observation: the BEV of :mod:`sb3_latent_safe.envs.bev`, uint8 (H, W, 3) or (H, W, 9) in ``semantic`` mode.
 
-The ``info`` dict of every step follows DESIGN.md's contract: ``cost``, ``cost_components``, ``infractions``,
+Every step's ``info`` follows the contract of docs/design.md section 3: ``cost``, ``cost_components``, ``infractions``,
 ``distance``, ``off_road_distance``, ``route_progress``, ``termination_reason``, ``must_stop``, ``scenario``,
 plus ``reward_terms`` and ``speed``.
 """

@@ -10,7 +10,7 @@ compare what the model imagines with what really happened.
 - :func:`action_statistics`: where the policy's locations sit, per action dimension, and how often its samples
   reach a bound (the collapse of docs/latent_swppo.md: every sample clipped to full brake).
 
-Timing, for one start state (real row ``t`` of a chunk; docs/design.md's row convention)::
+Timing, for one start state (real row ``t`` of a chunk; docs/design.md section 4's row convention)::
 
     real rows      o_t, a_{t-1}, r_t, c_t, is_first_t   (is_first_t: the RSSM reset before z_t)
     start          z_0 = posterior(o_t)        (detached: no gradient into the filter)

@@ -1,7 +1,7 @@
 """
 Latent SW-PPO (paper Algorithm 1): PPO in the latent space of a world model, with a state-wise barrier.
 
-One iteration of ``learn()`` (DESIGN section 5):
+One iteration of ``learn()`` (docs/design.md section 5):
 
 1. :meth:`LatentSWPPO.collect_rollouts`: ``n_steps`` real steps per env from the filtered latent state, sampled
    from the policy (plus ``exploration_noise``; uniform random actions during the seed phase), into the sequence
@@ -712,7 +712,7 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
 
     def _barrier_loss(self, features: th.Tensor) -> BarrierLoss:
         """
-        Eq. 9 on imagined states, with a gradient path to the actor (DESIGN section 5).
+        Eq. 9 on imagined states, with a gradient path to the actor (docs/design.md section 5).
 
         From each state ``z_{t-1}`` (imagined features, detached) a *fresh* reparameterised action
         ``a = rsample(pi(z_{t-1}))`` is taken and ``z_t = E[z_t | z_{t-1}, a]`` (the prior mean, Eq. 7's
