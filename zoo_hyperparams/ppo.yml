@@ -4,7 +4,7 @@
 # env keeps rl_zoo3's own ppo.yml. Keyed by env id; `default:` serves SafeBEV ids not listed.
 # Tuning status: NOT tuned. The settings are those of the stock-PPO learnability runs (sb3_latent_safe/train.py,
 # benchmarks/learning_curves.py: CnnPolicy, n_steps 256, n_epochs 4). frame_stack 4: a single BEV frame shows
-# neither speed nor speed limit, and PPO has no memory (DESIGN section 3). n_timesteps is a short smoke budget;
+# neither speed nor speed limit, and PPO has no memory (docs/design.md section 3). n_timesteps is a short smoke budget;
 # pass -n for real runs (the learnability report used 50k steps).
 #
 # Episode cost in the logs: CostMonitor outside the zoo's Monitor adds `c` to the episode info,

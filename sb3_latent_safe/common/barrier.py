@@ -14,7 +14,7 @@ and ``alpha(B(z_{t-1}))`` in its explanation of Eq. 9; we use the latter, the di
 the works the paper cites: ``B(z_t) >= (1 - alpha) B(z_{t-1}) + eta``, so the barrier may decay by at most a
 fraction ``alpha`` per step, and a state with ``B < 0`` must climb back.
 
-Which gradient goes where is the caller's choice, and it matters (DESIGN section 5): the barrier's parameters
+Which gradient goes where is the caller's choice, and it matters (docs/design.md section 5): the barrier's parameters
 learn from all three terms, while a policy should learn only from the derivative term, through a ``z_t`` that
 depends on its action. Pass the classification terms barrier values of states *detached* from the policy:
 otherwise the unsafe term would reward the policy for reaching states the barrier already scores as unsafe.

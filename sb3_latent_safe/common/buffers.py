@@ -1,5 +1,5 @@
 """
-Sequence replay buffer for the latent world model (DESIGN section 4).
+Sequence replay buffer for the latent world model (docs/design.md section 4).
 
 Frames are stored once, as ``uint8``, in a ring of shape ``(buffer_size, n_envs, C, H, W)``: column ``e``
 holds the stream of env ``e`` in time order, with its own write pointer. Row ``t`` of a stream follows

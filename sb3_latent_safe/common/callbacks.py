@@ -7,7 +7,7 @@ Callbacks that log the safety cost next to SB3's episode reward, for any SB3 alg
 - ``rollout/ep_cost_mean``: mean episode cost ``c`` over the window SB3 averages ``ep_rew_mean`` on
   (``model.ep_info_buffer``, ``stats_window_size`` episodes). Needs ``c`` in ``info["episode"]``,
   that is a :class:`~sb3_latent_safe.common.monitor.CostMonitor`; without one this key is not logged.
-- ``rollout/cost_rate``: all cost / all env steps since training started (CostRate in DESIGN.md
+- ``rollout/cost_rate``: all cost / all env steps since training started (CostRate in docs/design.md
   section 7; random ``learning_starts`` steps included). Read from ``info["cost"]`` of every step,
   so it needs no monitor.
 

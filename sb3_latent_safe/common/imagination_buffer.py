@@ -1,5 +1,5 @@
 """
-Imagined trajectories for PPO in latent space (paper section 4.4; DESIGN section 5, step 3).
+Imagined trajectories for PPO in latent space (paper section 4.4; docs/design.md section 5, step 3).
 
 :class:`ImaginationBuffer` subclasses SB3's ``RolloutBuffer`` so that PPO-style code reads it the usual way
 (``get(batch_size)``, ``values``, ``returns``), but it holds trajectories that the world model *imagined*: its

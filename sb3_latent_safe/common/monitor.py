@@ -71,7 +71,7 @@ def step_cost(info: dict[str, Any], missing_cost: str, where: str) -> float:
             return 0.0
         raise KeyError(
             f"{where}: info has no 'cost' key. The env must follow the info contract "
-            "(DESIGN.md section 3: a float info['cost'] on every step); "
+            "(docs/design.md section 3: a float info['cost'] on every step); "
             "pass missing_cost='zero' to count a missing cost as 0.0."
         )
     cost = float(info["cost"])

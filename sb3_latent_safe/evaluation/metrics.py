@@ -2,7 +2,7 @@
 Driving and safety metrics over episode records (paper section 6.1, CARLA leaderboard definitions).
 
 Everything here is a pure function of :class:`EpisodeRecord` objects, which are built from the
-per-step ``info`` dicts of the info contract (DESIGN.md section 3) with
+per-step ``info`` dicts of the info contract (docs/design.md section 3) with
 :meth:`EpisodeRecord.from_infos`. One episode is one route.
 
 Per route:
@@ -167,7 +167,7 @@ class EpisodeRecord:
             for key in REQUIRED_INFO_KEYS:
                 if key not in info:
                     raise KeyError(
-                        f"info at step {step} has no {key!r} key: the info contract (DESIGN.md section 3) "
+                        f"info at step {step} has no {key!r} key: the info contract (docs/design.md section 3) "
                         f"requires {REQUIRED_INFO_KEYS} on every step"
                     )
             cost += _non_negative(info["cost"], "cost", step)

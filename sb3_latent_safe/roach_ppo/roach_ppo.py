@@ -6,7 +6,7 @@ written from the paper (Roach's code is CC-BY-NC and none of it is used here).
 Roach's loss is ``L_ppo + L_ent + L_exp``: the clipped surrogate and value loss, an entropy term, and
 ``L_exp = lambda_exp * 1[T - N_z < t <= T] * KL(pi(. | o_t) || p_z)``, which pulls the action distribution of the
 last ``N_z`` steps before an episode-ending event ``z`` towards a prior ``p_z`` that would have avoided it. Here the
-events come from the info contract (DESIGN section 3), on the acceleration (``a_0``) and steering (``a_1``) dims:
+events come from the info contract (docs/design.md section 3), on the acceleration (``a_0``) and steering (``a_1``) dims:
 
 ===========================================================  ============================  ===================
 event                                                         steps pulled                  prior (on ``u``)

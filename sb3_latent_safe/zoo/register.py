@@ -1,5 +1,5 @@
 """
-Registration with the RL Zoo (rl_zoo3), without a fork and without a wrapper script (DESIGN section 9).
+Registration with the RL Zoo (rl_zoo3), without a fork and without a wrapper script (docs/design.md section 9).
 
 :func:`register` is called by the start-up hook (``zoo/_finder.py``) right after the ``rl_zoo3`` package is
 imported, before ``rl_zoo3.train``/``enjoy``/``record_video`` build their parsers. It relies on these facts of

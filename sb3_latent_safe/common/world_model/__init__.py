@@ -1,5 +1,5 @@
 """
-Latent world model of Latent SW-PPO (paper section 4.2, Eq. 5; DESIGN section 4).
+Latent world model of Latent SW-PPO (paper section 4.2, Eq. 5; docs/design.md section 4).
 
 - :class:`LatentWorldModel`: encoder, :class:`RSSM`, decoder, reward / cost / continuation heads and the loss;
 - :class:`WorldModelConfig` and :data:`PRESETS` (``"default"`` for a CPU, ``"paper"`` for section 5.2's sizes);
