@@ -34,9 +34,13 @@ from sb3_latent_safe.envs.bev import ACTOR_OBSTACLE, ACTOR_PEDESTRIAN, ACTOR_VEH
 from sb3_latent_safe.envs.costs import CostConfig, CostTracker, StepEvents
 from sb3_latent_safe.envs.reward import RewardConfig, completion_reward, desired_speed, driving_reward
 from sb3_latent_safe.envs.route import Route, RouteState, plan_route
-from sb3_latent_safe.envs.traffic_control import LIGHT_RED, Crosswalk, SignalController, TrafficLight
+from sb3_latent_safe.envs.traffic_control import LIGHT_RED, Crosswalk, SignalController, TrafficLight, pruned_road_class
 
 SOLID_LINES = (LineType.CONTINUOUS, LineType.CONTINUOUS_LINE)
+# Vectorised prefilters: below this many road users a plain loop is as cheap; a user is ruled out only when it is
+# beyond a test's bound by _SLACK metres, so rounding differences of the vectorised arithmetic cannot change a result.
+_PREFILTER_MIN_USERS = 6
+_SLACK = 1e-6
 
 # Our configuration keys and defaults. Every key is documented here; reward and cost keys are the fields of
 # RewardConfig / CostConfig with a "reward_" / "cost_" prefix.
@@ -195,6 +199,10 @@ class SafeDrivingMixin:
 
     def _setup_episode(self) -> None:
         """Plan the route, draw the static map and reset the per-episode trackers."""
+        # highway-env's Road / RegulatedRoad with the same answers found for less (neighbour search, priority rules).
+        pruned = pruned_road_class(self.road)
+        if pruned is not None:
+            self.road.__class__ = pruned
         ego = self.vehicle
         lane_index = ego.lane_index
         lane = self.road.network.get_lane(lane_index)
@@ -383,9 +391,18 @@ class SafeDrivingMixin:
         ego = self.vehicle
         forward = np.array([np.cos(ego.heading), np.sin(ego.heading)])
         right = np.array([-forward[1], forward[0]])
-        for other in self.road.vehicles + self.road.objects:
-            if other is ego or isinstance(other, Landmark) or getattr(other, "is_stop_line", False):
-                continue
+        users = [
+            o
+            for o in self.road.vehicles + self.road.objects
+            if o is not ego and not isinstance(o, Landmark) and not getattr(o, "is_stop_line", False)
+        ]
+        if len(users) >= _PREFILTER_MIN_USERS:
+            # All users at once, then the exact per-user test below on those not clearly outside the corridor.
+            offsets = np.array([o.position for o in users], dtype=float).reshape(-1, 2) - ego.position
+            ahead, side = offsets @ forward - ego.LENGTH / 2, offsets @ right
+            outside = (ahead < -_SLACK) | (ahead > distance + _SLACK) | (np.abs(side) > half_width + _SLACK)
+            users = [o for o, out in zip(users, outside, strict=True) if not out]
+        for other in users:
             offset = other.position - ego.position
             ahead = float(offset @ forward) - ego.LENGTH / 2
             if 0.0 <= ahead <= distance and abs(float(offset @ right)) <= half_width:

@@ -23,7 +23,12 @@ from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 
 from sb3_latent_safe.envs.safe_driving import SafeDrivingMixin
-from sb3_latent_safe.envs.traffic_control import Crosswalk, SignalController, TrafficLight, TrafficVehicle
+from sb3_latent_safe.envs.traffic_control import (
+    Crosswalk,
+    SignalController,
+    TrafficLight,
+    TrafficVehicle,
+)
 
 
 class _TrafficObeysLimits:

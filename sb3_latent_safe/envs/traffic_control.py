@@ -20,20 +20,160 @@ Both are advanced once per policy step (0.2 s at 5 Hz), which is fine for 20 s l
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
-from highway_env.road.lane import AbstractLane
+from highway_env import utils
+from highway_env.road.lane import AbstractLane, CircularLane, StraightLane
+from highway_env.road.regulation import RegulatedRoad
+from highway_env.road.road import Road
 from highway_env.vehicle.behavior import IDMVehicle
-from highway_env.vehicle.objects import RoadObject
+from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
+from highway_env.vehicle.objects import Landmark, RoadObject
 
 from sb3_latent_safe.envs.bev import LIGHT_GREEN, LIGHT_RED, LIGHT_YELLOW
 
 
 class TrafficVehicle(IDMVehicle):
     """highway-env's IDM/MOBIL vehicle that never reverses: plain IDM backs up at several m/s when an obstacle
-    appears closer than its jam distance (a light turning red just ahead), and drives into the car behind."""
+    appears closer than its jam distance (a light turning red just ahead), and drives into the car behind.
+
+    Its lane after every simulation step is found by :func:`closest_lane_index` (the lane highway-env's full scan
+    of the network would give, found from the lanes around the current one)."""
 
     MIN_SPEED = 0.0
+
+    def on_state_update(self) -> None:
+        if self.road:
+            self.lane_index = closest_lane_index(self.road.network, self.position, self.heading, self.lane_index)
+            self.lane = self.road.network.get_lane(self.lane_index)
+            if self.road.record_history:
+                self.history.appendleft(self.create_from(self))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Lane lookup
+#
+# highway-env's RoadNetwork.get_closest_lane_index evaluates ``lane.distance_with_heading`` on every lane of the
+# network and takes the first minimum. That distance is ``|lateral| + overshoot past the lane's ends + heading
+# term``; for straight and circular lanes its position part is the length of a path from the point to the lane's
+# centre line (along the lane's normal, then along the centre line), so it is at least the Euclidean distance from
+# the point to the centre line, and the heading term is non-negative. closest_lane_index evaluates the exact
+# distance on the lanes around the vehicle's current lane (its road, the roads out of its end node and into its
+# start node), then on every other lane whose Euclidean lower bound (computed for all lanes at once) does not
+# clear the best distance found by a margin; lanes of other classes (sine, polyline) are always evaluated. The
+# lanes skipped are strictly farther than the answer, so the first minimum over the evaluated lanes, in the
+# network's order, is highway-env's answer; anything unusual (no current lane, a NaN, a network changed since the
+# table was built) falls back to highway-env's full scan.
+
+_BOUND_MARGIN = 1e-6  # [m] a lane is skipped only if its lower bound exceeds the best distance by this much
+_MIN_LANES = 6  # below this many lanes the full scan is as cheap as the bounds
+
+
+class _LaneTable:
+    """Every lane of a network in its iteration order, with the arrays of the Euclidean lower bounds."""
+
+    def __init__(self, network) -> None:
+        self.indexes: list[tuple] = []
+        self.lanes: list[AbstractLane] = []
+        for _from, to_dict in network.graph.items():
+            for _to, lanes in to_dict.items():
+                for _id, lane in enumerate(lanes):
+                    self.indexes.append((_from, _to, _id))
+                    self.lanes.append(lane)
+        self.n = len(self.lanes)
+        self.graph_size = _graph_size(network)
+        self.position_of = {index: k for k, index in enumerate(self.indexes)}
+        straight = [k for k, lane in enumerate(self.lanes) if type(lane) is StraightLane]
+        circular = [k for k, lane in enumerate(self.lanes) if type(lane) is CircularLane]
+        self.straight = np.array(straight, dtype=np.int64)
+        self.circular = np.array(circular, dtype=np.int64)
+        self.seg_start = np.array([self.lanes[k].start for k in straight], dtype=float).reshape(-1, 2)
+        seg = np.array([self.lanes[k].end for k in straight], dtype=float).reshape(-1, 2) - self.seg_start
+        self.seg_length = np.linalg.norm(seg, axis=1)
+        self.seg_dir = np.divide(seg, self.seg_length[:, None], out=np.zeros_like(seg), where=self.seg_length[:, None] > 0)
+        self.arc_centre = np.array([self.lanes[k].center for k in circular], dtype=float).reshape(-1, 2)
+        self.arc_radius = np.array([self.lanes[k].radius for k in circular], dtype=float)
+        # A ball around each arc: centred on its middle point, through its farther end (valid for arcs <= 2 pi).
+        middles, reach = [], []
+        for k in circular:
+            lane = self.lanes[k]
+            middle = lane.position(lane.length / 2, 0.0)
+            ends = max(np.linalg.norm(lane.position(s, 0.0) - middle) for s in (0.0, lane.length))
+            swept = abs(lane.end_phase - lane.start_phase)
+            middles.append(middle)
+            reach.append(ends if swept <= 2 * np.pi else np.inf)
+        self.arc_middle = np.array(middles, dtype=float).reshape(-1, 2)
+        self.arc_reach = np.array(reach, dtype=float)
+        self._local: dict[tuple, list[int]] = {}
+
+    def lower_bounds(self, position: np.ndarray) -> np.ndarray:
+        """A lower bound of every lane's position distance; -inf for the lanes without one."""
+        bounds = np.full(self.n, -np.inf)
+        point = np.asarray(position, dtype=float)
+        if len(self.straight):
+            delta = point - self.seg_start
+            along = np.clip(np.einsum("ij,ij->i", delta, self.seg_dir), 0.0, self.seg_length)
+            bounds[self.straight] = np.linalg.norm(delta - along[:, None] * self.seg_dir, axis=1)
+        if len(self.circular):
+            ring = np.abs(np.linalg.norm(point - self.arc_centre, axis=1) - self.arc_radius)
+            ball = np.linalg.norm(point - self.arc_middle, axis=1) - self.arc_reach
+            bounds[self.circular] = np.maximum(ring, ball)
+        return bounds
+
+    def local(self, lane_index: tuple, network) -> list[int]:
+        """Positions of the lanes around a lane: its road, the roads out of its end and into its start node."""
+        cached = self._local.get(lane_index)
+        if cached is None:
+            _from, _to, _ = lane_index
+            roads = {(_from, _to)}
+            roads.update((_to, nxt) for nxt in network.graph.get(_to, {}))
+            roads.update((prev, _from) for prev, to_dict in network.graph.items() if _from in to_dict)
+            cached = sorted(k for k, index in enumerate(self.indexes) if index[:2] in roads)
+            self._local[lane_index] = cached
+        return cached
+
+
+def pruned_road_class(road: Any) -> type | None:
+    """The pruned class for a road of highway-env's exact ``Road`` or ``RegulatedRoad`` class, else None."""
+    return {Road: PrunedRoad, RegulatedRoad: PrunedRegulatedRoad}.get(type(road))
+
+
+def _graph_size(network) -> int:
+    return sum(len(lanes) for to_dict in network.graph.values() for lanes in to_dict.values())
+
+
+def _lane_table(network) -> _LaneTable:
+    table = getattr(network, "_sb3_lane_table", None)
+    if table is None or table.graph_size != _graph_size(network):
+        table = _LaneTable(network)
+        network._sb3_lane_table = table
+    return table
+
+
+def closest_lane_index(network, position: np.ndarray, heading: float | None, hint: tuple | None = None) -> tuple:
+    """``network.get_closest_lane_index(position, heading)``, found from the lanes around lane ``hint``."""
+    table = _lane_table(network)
+    start = table.position_of.get(hint) if isinstance(hint, tuple) else None
+    if table.n < _MIN_LANES or start is None or table.lanes[start] is not network.get_lane(hint):
+        return network.get_closest_lane_index(position, heading)
+    distances: dict[int, float] = {}
+    for k in table.local(hint, network):
+        distances[k] = table.lanes[k].distance_with_heading(position, heading)
+    best = min(distances.values())
+    if not np.isfinite(best):
+        return network.get_closest_lane_index(position, heading)
+    bounds = table.lower_bounds(position)
+    threshold = best + _BOUND_MARGIN * (1.0 + abs(best))
+    for k in np.flatnonzero(~(bounds > threshold)):  # not clear of the best: evaluate (NaN bounds included)
+        k = int(k)
+        if k not in distances:
+            distances[k] = table.lanes[k].distance_with_heading(position, heading)
+    order = sorted(distances)
+    values = [distances[k] for k in order]
+    if not all(np.isfinite(values)):
+        return network.get_closest_lane_index(position, heading)
+    return table.indexes[order[int(np.argmin(values))]]
 
 
 class StopLineMarker(RoadObject):
@@ -221,3 +361,143 @@ class Crosswalk:
             self.next_start = self.time + float(rng.exponential(self.mean_interval))
         elif not may_walk:
             self.next_start = max(self.next_start, self.time)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Priority rules
+
+
+_NEIGHBOUR_MIN_USERS = 6  # below this many road users the plain loop is as cheap as the prefilter
+
+
+class _PrunedNeighbours:
+    """``Road.neighbour_vehicles`` with a prefilter: for straight search lanes, every road user's lane coordinates
+    are computed at once and the users clearly off the lane (beyond ``on_lane``'s bounds by a margin) are skipped;
+    the others go through highway-env's own test, in the same order, so the answer is the same."""
+
+    vehicles: list
+    objects: list
+    network: Any
+    neighbour_vehicles_connected_lanes: bool
+
+    def neighbour_vehicles(self, vehicle, lane_index=None):
+        lane_index = lane_index or vehicle.lane_index
+        if not lane_index:
+            return None, None
+        lane = self.network.get_lane(lane_index)
+        s = lane.local_coordinates(vehicle.position)[0]
+        searched: list[tuple[AbstractLane, float]] = [(lane, 0)]
+        if self.neighbour_vehicles_connected_lanes:  # the next and previous roads, in highway-env's order
+            _from, _to, _id = lane_index
+            for next_lanes in self.network.graph.get(_to, {}).values():
+                if next_lanes:
+                    searched.append((next_lanes[_id] if _id < len(next_lanes) else next_lanes[0], lane.length))
+            for to_dict in self.network.graph.values():
+                previous = to_dict.get(_from) if _from in to_dict else None
+                if previous:
+                    previous_lane = previous[_id] if _id < len(previous) else previous[0]
+                    searched.append((previous_lane, -previous_lane.length))
+        users = [v for v in self.vehicles + self.objects if v is not vehicle and not isinstance(v, Landmark)]
+        maybe = _maybe_on_lanes(users, [search_lane for search_lane, _ in searched])
+        s_front = s_rear = None
+        v_front = v_rear = None
+        for u, user in enumerate(users):
+            for k, (search_lane, offset) in enumerate(searched):
+                if maybe is not None and not maybe[k, u]:
+                    continue
+                s_v, lat_v = search_lane.local_coordinates(user.position)
+                if not search_lane.on_lane(user.position, s_v, lat_v, margin=1):
+                    continue
+                s_v += offset
+                if s <= s_v and (s_front is None or s_v <= s_front):
+                    s_front, v_front = s_v, user
+                if s_v < s and (s_rear is None or s_v > s_rear):
+                    s_rear, v_rear = s_v, user
+                break
+        return v_front, v_rear
+
+
+def _maybe_on_lanes(users: list, lanes: list[AbstractLane], margin: float = 1.0, slack: float = 1e-6) -> np.ndarray | None:
+    """(lanes, users): False where a user is certainly not ``on_lane(margin=1)`` of a straight lane; None: no prefilter."""
+    if len(users) < _NEIGHBOUR_MIN_USERS:
+        return None
+    positions = np.array([user.position for user in users], dtype=float).reshape(-1, 2)
+    maybe = np.ones((len(lanes), len(users)), dtype=bool)
+    for k, lane in enumerate(lanes):
+        if type(lane) is not StraightLane:
+            continue
+        delta = positions - lane.start
+        longitudinal = delta @ lane.direction
+        lateral = delta @ lane.direction_lateral
+        off = (np.abs(lateral) > lane.width / 2 + margin + slack) | (longitudinal < -lane.VEHICLE_LENGTH - slack)
+        off |= longitudinal > lane.length + lane.VEHICLE_LENGTH + slack
+        maybe[k] = ~off
+    return maybe
+
+
+class PrunedRoad(_PrunedNeighbours, Road):
+    """highway-env's ``Road`` with the prefiltered neighbour search (same answers)."""
+
+
+class PrunedRegulatedRoad(_PrunedNeighbours, RegulatedRoad):
+    """highway-env's ``RegulatedRoad`` with the prefiltered neighbour search, and the same conflicts found for less:
+    each vehicle's constant-speed trajectory is predicted once per rule enforcement instead of once per pair (the
+    prediction of the ego, a plain
+    kinematic vehicle, deep-copies the road), and a pair's time steps are pruned by their distance, computed for all
+    steps at once, before highway-env's own per-step test runs on the steps left. Predictions have no side effect and
+    read only the vehicle's own state, which the enforcement does not change (it sets target speeds and colours), so
+    the yielding decisions are the same; a step is pruned only if its distance exceeds the spherical pre-check's
+    threshold by a margin, so the per-step test would have skipped it too."""
+
+    def enforce_road_rules(self) -> None:
+        for v in self.vehicles:  # release the vehicles that yielded long enough (as RegulatedRoad does)
+            if getattr(v, "is_yielding", False):
+                if v.yield_timer >= self.YIELD_DURATION * self.REGULATION_FREQUENCY:
+                    v.target_speed = v.lane.speed_limit
+                    delattr(v, "color")
+                    v.is_yielding = False
+                else:
+                    v.yield_timer += 1
+        times = np.arange(0.25, 3, 0.25)  # RegulatedRoad.is_conflict_possible's default horizon and step
+        predictions: dict[int, tuple[np.ndarray, list, list]] = {}
+
+        def predicted(vehicle) -> tuple[np.ndarray, list, list]:
+            cached = predictions.get(id(vehicle))
+            if cached is None:
+                positions, headings = vehicle.predict_trajectory_constant_speed(times)
+                cached = (np.array(positions, dtype=float).reshape(-1, 2), list(positions), list(headings))
+                predictions[id(vehicle)] = cached
+            return cached
+
+        vehicles = list(self.vehicles)
+        for i in range(len(vehicles) - 1):
+            for j in range(i + 1, len(vehicles)):
+                if self._conflict(vehicles[i], vehicles[j], predicted(vehicles[i]), predicted(vehicles[j])):
+                    yielding = self.respect_priorities(vehicles[i], vehicles[j])
+                    controlled = isinstance(yielding, ControlledVehicle) and not isinstance(yielding, MDPVehicle)
+                    if yielding is not None and controlled:
+                        yielding.color = self.YIELDING_COLOR
+                        yielding.target_speed = 0
+                        yielding.is_yielding = True
+                        yielding.yield_timer = 0
+
+    @staticmethod
+    def _conflict(v1, v2, first: tuple, second: tuple) -> bool:
+        """``RegulatedRoad.is_conflict_possible(v1, v2)`` on the predicted trajectories."""
+        array_1, positions_1, headings_1 = first
+        array_2, positions_2, headings_2 = second
+        n = min(len(positions_1), len(positions_2))
+        if n == 0:
+            return False
+        gaps = np.linalg.norm(array_2[:n] - array_1[:n], axis=1)
+        near = np.flatnonzero(~(gaps > v1.LENGTH * (1 + 1e-9) + 1e-6))  # NaN stays in
+        for t in near:
+            position_1, heading_1, position_2, heading_2 = positions_1[t], headings_1[t], positions_2[t], headings_2[t]
+            if np.linalg.norm(position_2 - position_1) > v1.LENGTH:
+                continue
+            if utils.rotated_rectangles_intersect(
+                (position_1, 1.5 * v1.LENGTH, 0.9 * v1.WIDTH, heading_1),
+                (position_2, 1.5 * v2.LENGTH, 0.9 * v2.WIDTH, heading_2),
+            ):
+                return True
+        return False

@@ -1,0 +1,67 @@
+"""Record the reference env traces of ``tests/env_traces.py`` with the code on ``PYTHONPATH``.
+
+Usage (reference: the commit before the env speed-ups, in a worktree)::
+
+    git worktree add /tmp/ref <commit>
+    PYTHONPATH=/tmp/ref python tests/data/make_env_traces.py tests/data/env_traces.json --seeds 0,1,2,3,4 --steps 500
+
+With ``--check FILE`` it records the same traces with the current code and compares them with FILE instead (the
+slow, full check: every scenario, both drivers, every seed of the file, every step).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), os.pardir))
+
+from env_traces import WINDOW, all_traces, first_difference  # noqa: E402
+
+import sb3_latent_safe  # noqa: E402
+
+
+def _commit(path: str) -> str:
+    try:
+        result = subprocess.run(["git", "-C", path, "rev-parse", "HEAD"], capture_output=True, text=True, check=True)
+        return result.stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("path", help="JSON file to write (or, with --check, to compare with)")
+    parser.add_argument("--seeds", default="0,1,2,3,4")
+    parser.add_argument("--steps", type=int, default=500)
+    parser.add_argument("--check", action="store_true", help="compare the current code with the file instead")
+    args = parser.parse_args()
+    package = os.path.dirname(os.path.dirname(os.path.abspath(sb3_latent_safe.__file__)))
+    start = time.perf_counter()
+    if args.check:
+        with open(args.path) as handle:
+            reference = json.load(handle)
+        seeds = reference["seeds"]
+        current = all_traces(seeds, reference["steps"], reference["window"], verbose=True)
+        bad = {key: first_difference(reference["traces"][key], value, reference["window"]) for key, value in current.items()}
+        bad = {key: why for key, why in bad.items() if why is not None}
+        print(f"code {package} ({_commit(package)}) against {args.path} (commit {reference['commit']}): "
+              f"{len(current)} traces x {reference['steps']} steps, {len(bad)} differ, {time.perf_counter() - start:.0f} s")
+        for key, why in bad.items():
+            print(f"  {key}: {why}")
+        sys.exit(1 if bad else 0)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    traces = all_traces(seeds, args.steps, WINDOW, verbose=True)
+    data = {"commit": _commit(package), "seeds": seeds, "steps": args.steps, "window": WINDOW, "traces": traces}
+    with open(args.path, "w") as handle:
+        json.dump(data, handle, indent=0, sort_keys=True)
+        handle.write("\n")
+    print(f"wrote {args.path}: {len(traces)} traces from {package} in {time.perf_counter() - start:.0f} s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,146 @@
+"""The env speed-ups change nothing: traces identical to the reference commit's, and each pruned lookup equal to
+highway-env's own on the scenarios' roads.
+
+``tests/data/env_traces.json`` holds the reference traces (``tests/env_traces.py``: running SHA-256 digests of every
+step's observation bytes, reward, flags and info, every 20 steps), recorded with the code before the speed-ups by
+``tests/data/make_env_traces.py``. The default suite checks the first 60 steps of seed 0 on every scenario with both
+drivers; the slow test checks every recorded seed and step.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from env_traces import DRIVERS, all_traces, first_difference, trace, trace_key
+from highway_env.road.regulation import RegulatedRoad
+from highway_env.road.road import Road
+
+from sb3_latent_safe.envs import SCENARIOS
+from sb3_latent_safe.envs.scripted import ScriptedDriver
+from sb3_latent_safe.envs.traffic_control import PrunedRegulatedRoad, PrunedRoad, TrafficVehicle, closest_lane_index
+
+REFERENCE = os.path.join(os.path.dirname(__file__), "data", "env_traces.json")
+QUICK_STEPS = 60
+
+
+@pytest.fixture(scope="module")
+def reference() -> dict:
+    with open(REFERENCE) as handle:
+        return json.load(handle)
+
+
+@pytest.mark.parametrize("driver", sorted(DRIVERS))
+@pytest.mark.parametrize("env_id", sorted(SCENARIOS))
+def test_first_steps_match_reference(reference, env_id, driver):
+    window = reference["window"]
+    current = trace(env_id, driver, reference["seeds"][0], QUICK_STEPS, window)
+    expected = reference["traces"][trace_key(env_id, driver, reference["seeds"][0])][: QUICK_STEPS // window]
+    assert first_difference(expected, current, window) is None
+
+
+@pytest.mark.slow
+def test_every_recorded_step_matches_reference(reference):
+    current = all_traces(reference["seeds"], reference["steps"], reference["window"])
+    bad = {key: first_difference(reference["traces"][key], value, reference["window"]) for key, value in current.items()}
+    assert {key: why for key, why in bad.items() if why is not None} == {}
+
+
+def test_trace_detects_a_changed_step(monkeypatch):
+    """A one-ulp change in one step's reward changes the trace from that step's window on."""
+    window = 5
+    clean = trace("SafeBEV-LaneKeep-v0", "scripted", 0, 20, window)
+    from sb3_latent_safe.envs.safe_driving import SafeDrivingMixin
+
+    original = SafeDrivingMixin._reward
+    calls = {"n": 0}
+
+    def nudged(self, action):
+        calls["n"] += 1
+        value = original(self, action)
+        return float(np.nextafter(value, np.inf)) if calls["n"] == 7 else value
+
+    monkeypatch.setattr(SafeDrivingMixin, "_reward", nudged)
+    changed = trace("SafeBEV-LaneKeep-v0", "scripted", 0, 20, window)
+    assert changed[0] == clean[0] and changed[1] != clean[1]
+    assert "steps 6-10" in first_difference(clean, changed, window)
+
+
+def _scene(env_id: str, seed: int, steps: int):
+    """A scenario after ``steps`` scripted steps (traffic spread over the road)."""
+    env = gym.make(env_id)
+    env.reset(seed=seed)
+    driver = ScriptedDriver(env)
+    for _ in range(steps):
+        _, _, terminated, truncated, _ = env.step(driver())
+        if terminated or truncated:
+            break
+    return env
+
+
+@pytest.mark.parametrize("env_id", sorted(SCENARIOS))
+def test_closest_lane_index_equals_full_scan(env_id):
+    env = _scene(env_id, 0, 5)
+    network = env.unwrapped.road.network
+    indexes = [(a, b, i) for a, tos in network.graph.items() for b, lanes in tos.items() for i in range(len(lanes))]
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        lane_index = indexes[rng.integers(len(indexes))]
+        lane = network.get_lane(lane_index)
+        s = rng.uniform(-10.0, lane.length + 10.0)
+        position = lane.position(s, rng.normal(0.0, 3.0))
+        heading = lane.heading_at(s) + rng.normal(0.0, 0.5)
+        hint = indexes[rng.integers(len(indexes))] if rng.random() < 0.3 else lane_index  # a wrong hint too
+        assert closest_lane_index(network, position, heading, hint) == network.get_closest_lane_index(position, heading)
+    env.close()
+
+
+@pytest.mark.parametrize("env_id", sorted(SCENARIOS))
+def test_pruned_neighbour_search_equals_highway_env(env_id):
+    env = _scene(env_id, 1, 30)
+    road = env.unwrapped.road
+    assert type(road) in (PrunedRoad, PrunedRegulatedRoad)
+    checked = 0
+    for vehicle in road.vehicles:
+        lanes = [vehicle.lane_index, *road.network.side_lanes(vehicle.lane_index)]
+        for lane_index in lanes:
+            for connected in (False, True):
+                road.neighbour_vehicles_connected_lanes = connected
+                assert road.neighbour_vehicles(vehicle, lane_index) == Road.neighbour_vehicles(road, vehicle, lane_index)
+                checked += 1
+    road.neighbour_vehicles_connected_lanes = False
+    assert checked > 0
+    env.close()
+
+
+def test_pruned_priority_rules_equal_highway_env():
+    """Same conflicts on every pair of a busy intersection, and the same yielding after enforcing the rules."""
+    env = _scene("SafeBEV-Intersection-v0", 3, 40)
+    road = env.unwrapped.road
+    assert type(road) is PrunedRegulatedRoad and any(isinstance(v, TrafficVehicle) for v in road.vehicles)
+    times = np.arange(0.25, 3, 0.25)
+    for i, v1 in enumerate(road.vehicles):
+        for v2 in road.vehicles[i + 1 :]:
+            expected = RegulatedRoad.is_conflict_possible(v1, v2)
+            p1, h1 = v1.predict_trajectory_constant_speed(times)
+            p2, h2 = v2.predict_trajectory_constant_speed(times)
+            first = (np.array(p1).reshape(-1, 2), list(p1), list(h1))
+            second = (np.array(p2).reshape(-1, 2), list(p2), list(h2))
+            assert PrunedRegulatedRoad._conflict(v1, v2, first, second) == bool(expected)
+    env.close()
+    # The whole enforcement on two copies of one scene: the same vehicles yield.
+    env = _scene("SafeBEV-Intersection-v0", 3, 40)
+    pruned = env.unwrapped.road
+    plain = copy.deepcopy(pruned)
+    plain.__class__ = RegulatedRoad
+    pruned.enforce_road_rules()
+    plain.enforce_road_rules()
+    def state(road):
+        return [(getattr(v, "is_yielding", False), getattr(v, "target_speed", None)) for v in road.vehicles]
+
+    assert state(pruned) == state(plain)
+    env.close()
