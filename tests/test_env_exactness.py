@@ -144,3 +144,27 @@ def test_pruned_priority_rules_equal_highway_env():
 
     assert state(pruned) == state(plain)
     env.close()
+
+
+@pytest.mark.parametrize("env_id", ["SafeBEV-Highway-v0", "SafeBEV-Intersection-v0", "SafeBEV-Crosswalk-v0"])
+def test_pruned_collision_loop_equals_highway_env(env_id):
+    """One simulation step of two copies of a scene with the road users pushed together: the same crashes and impacts."""
+    env = _scene(env_id, 2, 10)
+    pruned = env.unwrapped.road
+    rng = np.random.default_rng(0)
+    ego = env.unwrapped.vehicle
+    for k, user in enumerate(pruned.vehicles[1::2]):  # every other vehicle next to the ego or another one: some touch
+        anchor = ego if k == 0 else pruned.vehicles[int(rng.integers(len(pruned.vehicles)))]
+        user.position = anchor.position + rng.normal(0.0, 1.0 if k == 0 else 2.5, size=2)
+    plain = copy.deepcopy(pruned)
+    plain.__class__ = Road if type(pruned) is PrunedRoad else RegulatedRoad
+    pruned.step(0.1)
+    plain.step(0.1)
+
+    def state(road):
+        return [(u.crashed, tuple(np.asarray(u.impact).tolist()) if u.impact is not None else None, u.hit)
+                for u in road.vehicles + road.objects]
+
+    assert state(pruned) == state(plain)
+    assert any(u.crashed for u in pruned.vehicles) and ego in pruned.vehicles
+    env.close()

@@ -370,15 +370,38 @@ class Crosswalk:
 _NEIGHBOUR_MIN_USERS = 6  # below this many road users the plain loop is as cheap as the prefilter
 
 
-class _PrunedNeighbours:
-    """``Road.neighbour_vehicles`` with a prefilter: for straight search lanes, every road user's lane coordinates
-    are computed at once and the users clearly off the lane (beyond ``on_lane``'s bounds by a margin) are skipped;
-    the others go through highway-env's own test, in the same order, so the answer is the same."""
+class _PrunedRoadMixin(Road):
+    """highway-env's ``Road`` with prefilters that leave every answer the same.
 
-    vehicles: list
-    objects: list
-    network: Any
-    neighbour_vehicles_connected_lanes: bool
+    - ``neighbour_vehicles``: for straight search lanes, every road user's lane coordinates are computed at once (once
+      per lane while the road acts, when nobody moves) and the users clearly off the lane (beyond ``on_lane``'s bounds
+      by a margin) are skipped; the others go through highway-env's own test, in the same order.
+    - ``step``: the collision loop skips the pairs whose distance, computed for all pairs at once, clearly exceeds
+      ``_is_colliding``'s spherical pre-check (which would return "no collision" for them, and ``handle_collisions``
+      then does nothing); the other pairs are handled by highway-env, in the same order.
+    """
+
+    def step(self, dt: float) -> None:
+        for vehicle in self.vehicles:
+            vehicle.step(dt)
+        vehicles, objects = self.vehicles, self.objects
+        users = vehicles + objects
+        if len(users) < _NEIGHBOUR_MIN_USERS:
+            near = None
+        else:
+            positions = _positions(users)
+            diagonals = np.array([user.diagonal for user in users], dtype=float)
+            speeds = np.array([vehicle.speed for vehicle in vehicles], dtype=float)
+            gaps = np.linalg.norm(positions[: len(vehicles), None, :] - positions[None, :, :], axis=2)
+            reach = (diagonals[: len(vehicles), None] + diagonals[None, :]) / 2 + speeds[:, None] * dt
+            near = ~(gaps > reach + 1e-6 * (1.0 + np.abs(reach)))  # NaN stays in
+        for i, vehicle in enumerate(vehicles):
+            if near is None:
+                others = vehicles[i + 1 :] + objects
+            else:
+                others = [users[j] for j in np.flatnonzero(near[i]).tolist() if j > i]
+            for other in others:
+                vehicle.handle_collisions(other, dt)
 
     def neighbour_vehicles(self, vehicle, lane_index=None):
         lane_index = lane_index or vehicle.lane_index
@@ -397,11 +420,18 @@ class _PrunedNeighbours:
                 if previous:
                     previous_lane = previous[_id] if _id < len(previous) else previous[0]
                     searched.append((previous_lane, -previous_lane.length))
-        users = [v for v in self.vehicles + self.objects if v is not vehicle and not isinstance(v, Landmark)]
-        maybe = _maybe_on_lanes(users, [search_lane for search_lane, _ in searched])
+        users = self._act_users if self._act_users is not None else self.vehicles + self.objects
+        maybe = self._maybe_on_lanes(users, [search_lane for search_lane, _ in searched])
+        if maybe is not None:
+            keep = np.flatnonzero(maybe.any(axis=0)).tolist()
+            candidates = [(u, users[u]) for u in keep]
+        else:
+            candidates = list(enumerate(users))
         s_front = s_rear = None
         v_front = v_rear = None
-        for u, user in enumerate(users):
+        for u, user in candidates:
+            if user is vehicle or isinstance(user, Landmark):
+                continue
             for k, (search_lane, offset) in enumerate(searched):
                 if maybe is not None and not maybe[k, u]:
                     continue
@@ -416,31 +446,61 @@ class _PrunedNeighbours:
                 break
         return v_front, v_rear
 
+    # While the road acts, no road user moves: the users' positions and their masks per lane are computed once.
+    _act_users: list | None = None
+    _act_positions: np.ndarray | None = None
+    _act_masks: dict | None = None
 
-def _maybe_on_lanes(users: list, lanes: list[AbstractLane], margin: float = 1.0, slack: float = 1e-6) -> np.ndarray | None:
-    """(lanes, users): False where a user is certainly not ``on_lane(margin=1)`` of a straight lane; None: no prefilter."""
-    if len(users) < _NEIGHBOUR_MIN_USERS:
-        return None
-    positions = np.array([user.position for user in users], dtype=float).reshape(-1, 2)
-    maybe = np.ones((len(lanes), len(users)), dtype=bool)
-    for k, lane in enumerate(lanes):
-        if type(lane) is not StraightLane:
-            continue
-        delta = positions - lane.start
-        longitudinal = delta @ lane.direction
-        lateral = delta @ lane.direction_lateral
-        off = (np.abs(lateral) > lane.width / 2 + margin + slack) | (longitudinal < -lane.VEHICLE_LENGTH - slack)
-        off |= longitudinal > lane.length + lane.VEHICLE_LENGTH + slack
-        maybe[k] = ~off
-    return maybe
+    def act(self) -> None:
+        self._act_users = self.vehicles + self.objects
+        self._act_positions = _positions(self._act_users)
+        self._act_masks = {}
+        try:
+            super().act()  # type: ignore[misc]
+        finally:
+            self._act_users = self._act_positions = self._act_masks = None
+
+    def _maybe_on_lanes(self, users: list, lanes: list[AbstractLane]) -> np.ndarray | None:
+        """(lanes, users): False where a user is certainly not ``on_lane(margin=1)`` of a straight lane; None: no
+        prefilter (few users)."""
+        if len(users) < _NEIGHBOUR_MIN_USERS:
+            return None
+        acting = self._act_masks is not None
+        positions = self._act_positions if acting else _positions(users)
+        maybe = np.ones((len(lanes), len(users)), dtype=bool)
+        for k, lane in enumerate(lanes):
+            if type(lane) is not StraightLane:
+                continue
+            cached = self._act_masks.get(id(lane)) if acting else None
+            if cached is None:
+                cached = (lane, _maybe_on_lane(positions, lane))
+                if acting:
+                    self._act_masks[id(lane)] = cached
+            maybe[k] = cached[1]
+        return maybe
 
 
-class PrunedRoad(_PrunedNeighbours, Road):
-    """highway-env's ``Road`` with the prefiltered neighbour search (same answers)."""
+def _positions(users: list) -> np.ndarray:
+    return np.array([user.position for user in users], dtype=float).reshape(-1, 2)
 
 
-class PrunedRegulatedRoad(_PrunedNeighbours, RegulatedRoad):
-    """highway-env's ``RegulatedRoad`` with the prefiltered neighbour search, and the same conflicts found for less:
+def _maybe_on_lane(positions: np.ndarray, lane: StraightLane, margin: float = 1.0, slack: float = 1e-6) -> np.ndarray:
+    """False where a position is beyond ``lane.on_lane(margin=margin)``'s bounds by more than ``slack`` metres."""
+    delta = positions - lane.start
+    longitudinal = delta @ lane.direction
+    lateral = delta @ lane.direction_lateral
+    off = (np.abs(lateral) > lane.width / 2 + margin + slack) | (longitudinal < -lane.VEHICLE_LENGTH - slack)
+    off |= longitudinal > lane.length + lane.VEHICLE_LENGTH + slack
+    return ~off
+
+
+class PrunedRoad(_PrunedRoadMixin):
+    """highway-env's ``Road`` with the prefiltered neighbour search and collision loop (same answers)."""
+
+
+class PrunedRegulatedRoad(RegulatedRoad, _PrunedRoadMixin):
+    """highway-env's ``RegulatedRoad`` (its ``step`` runs first, then ours) with the prefiltered neighbour search and
+    collision loop, and the same conflicts found for less:
     each vehicle's constant-speed trajectory is predicted once per rule enforcement instead of once per pair (the
     prediction of the ego, a plain
     kinematic vehicle, deep-copies the road), and a pair's time steps are pruned by their distance, computed for all
