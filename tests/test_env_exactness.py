@@ -20,7 +20,7 @@ from env_traces import DRIVERS, all_traces, first_difference, trace, trace_key
 from highway_env.road.regulation import RegulatedRoad
 from highway_env.road.road import Road
 
-from sb3_latent_safe.envs import SCENARIOS
+from sb3_latent_safe.envs import SCENARIOS, traffic_control
 from sb3_latent_safe.envs.scripted import ScriptedDriver
 from sb3_latent_safe.envs.traffic_control import PrunedRegulatedRoad, PrunedRoad, TrafficVehicle, closest_lane_index
 
@@ -83,7 +83,8 @@ def _scene(env_id: str, seed: int, steps: int):
 
 
 @pytest.mark.parametrize("env_id", sorted(SCENARIOS))
-def test_closest_lane_index_equals_full_scan(env_id):
+def test_closest_lane_index_equals_full_scan(env_id, monkeypatch):
+    monkeypatch.setattr(traffic_control, "_MIN_LANES", 0)  # the bounds on every network, however small
     env = _scene(env_id, 0, 5)
     network = env.unwrapped.road.network
     indexes = [(a, b, i) for a, tos in network.graph.items() for b, lanes in tos.items() for i in range(len(lanes))]
@@ -100,7 +101,8 @@ def test_closest_lane_index_equals_full_scan(env_id):
 
 
 @pytest.mark.parametrize("env_id", sorted(SCENARIOS))
-def test_pruned_neighbour_search_equals_highway_env(env_id):
+def test_pruned_neighbour_search_equals_highway_env(env_id, monkeypatch):
+    monkeypatch.setattr(traffic_control, "_NEIGHBOUR_MIN_USERS", 0)  # the prefilter however few the road users
     env = _scene(env_id, 1, 30)
     road = env.unwrapped.road
     assert type(road) in (PrunedRoad, PrunedRegulatedRoad)
@@ -147,7 +149,8 @@ def test_pruned_priority_rules_equal_highway_env():
 
 
 @pytest.mark.parametrize("env_id", ["SafeBEV-Highway-v0", "SafeBEV-Intersection-v0", "SafeBEV-Crosswalk-v0"])
-def test_pruned_collision_loop_equals_highway_env(env_id):
+def test_pruned_collision_loop_equals_highway_env(env_id, monkeypatch):
+    monkeypatch.setattr(traffic_control, "_NEIGHBOUR_MIN_USERS", 0)
     """One simulation step of two copies of a scene with the road users pushed together: the same crashes and impacts."""
     env = _scene(env_id, 2, 10)
     pruned = env.unwrapped.road

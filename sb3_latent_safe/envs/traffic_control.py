@@ -67,7 +67,7 @@ class TrafficVehicle(IDMVehicle):
 # table was built) falls back to highway-env's full scan.
 
 _BOUND_MARGIN = 1e-6  # [m] a lane is skipped only if its lower bound exceeds the best distance by this much
-_MIN_LANES = 6  # below this many lanes the full scan is as cheap as the bounds
+_MIN_LANES = 20  # below this many lanes the full scan is cheaper than the bounds (measured: Racetrack, 18 lanes, slower)
 
 
 class _LaneTable:
@@ -367,7 +367,7 @@ class Crosswalk:
 # Priority rules
 
 
-_NEIGHBOUR_MIN_USERS = 6  # below this many road users the plain loop is as cheap as the prefilter
+_NEIGHBOUR_MIN_USERS = 12  # below this many road users the plain loops are cheaper than the prefilters (measured)
 
 
 class _PrunedRoadMixin(Road):
