@@ -171,3 +171,18 @@ def test_pruned_collision_loop_equals_highway_env(env_id, monkeypatch):
     assert state(pruned) == state(plain)
     assert any(u.crashed for u in pruned.vehicles) and ego in pruned.vehicles
     env.close()
+
+
+def test_an_intersection_leaves_other_scenarios_traffic_alone():
+    # highway-env's IntersectionEnv writes IDM parameters onto its traffic class at every reset; with a class of its
+    # own, a scenario's trace is the same whether or not an intersection was built before it in the process
+    fresh = trace("SafeBEV-Crosswalk-v0", "scripted", 0, QUICK_STEPS)
+    params = ("DISTANCE_WANTED", "COMFORT_ACC_MAX", "COMFORT_ACC_MIN")
+    before = {name: getattr(TrafficVehicle, name) for name in params}
+    env = gym.make("SafeBEV-Intersection-v0")
+    env.reset(seed=0)
+    kinds = {type(v).__name__ for v in env.unwrapped.road.vehicles}
+    assert "IntersectionTrafficVehicle" in kinds and "TrafficVehicle" not in kinds, kinds
+    env.close()
+    assert {name: getattr(TrafficVehicle, name) for name in params} == before
+    assert trace("SafeBEV-Crosswalk-v0", "scripted", 0, QUICK_STEPS) == fresh

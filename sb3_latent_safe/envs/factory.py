@@ -25,6 +25,7 @@ from typing import Any
 import gymnasium as gym
 from gymnasium.envs.registration import load_env_creator
 from highway_env.envs.common.abstract import AbstractEnv
+from highway_env.envs.intersection_env import IntersectionEnv
 from highway_env.envs.lane_keeping_env import LaneKeepingEnv
 from highway_env.envs.parking_env import ParkingEnv
 from highway_env.envs.racetrack_env import RacetrackEnv
@@ -32,7 +33,7 @@ from highway_env.envs.roundabout_env import RoundaboutEnv
 from highway_env.envs.u_turn_env import UTurnEnv
 
 from sb3_latent_safe.envs.safe_driving import _OWNED_KEYS, SafeDrivingMixin
-from sb3_latent_safe.envs.scenarios import SafeRacetrackEnv, SafeRoundaboutEnv, _TrafficObeysLimits
+from sb3_latent_safe.envs.scenarios import SafeIntersectionEnv, SafeRacetrackEnv, SafeRoundaboutEnv, _TrafficObeysLimits
 
 #: stock env classes (and their subclasses) on which no route can be followed, with the reason
 UNSUPPORTED: dict[type, str] = {
@@ -54,6 +55,8 @@ ROAD_DEFAULTS: dict[type, dict] = {
     RoundaboutEnv: {key: SafeRoundaboutEnv.scenario_config()[key] for key in _CURVE_KEYS},
     RacetrackEnv: {key: SafeRacetrackEnv.scenario_config()[key] for key in _CURVE_KEYS},
     UTurnEnv: {"steering_range": SafeRacetrackEnv.scenario_config()["steering_range"]},
+    # IntersectionEnv sets IDM parameters on its traffic class at every reset: a class of its own (traffic_control.py)
+    IntersectionEnv: {"other_vehicles_type": SafeIntersectionEnv.scenario_config()["other_vehicles_type"]},
 }
 
 

@@ -191,7 +191,14 @@ class SafeIntersectionEnv(SafeDrivingMixin, _TrafficObeysLimits, IntersectionEnv
 
     @classmethod
     def scenario_config(cls) -> dict:
-        return {"steering_range": 0.35, "duration": 60.0, "route_length": 1000.0, "destination": None}
+        return {
+            "steering_range": 0.35,
+            "duration": 60.0,
+            "route_length": 1000.0,
+            "destination": None,
+            # IntersectionEnv sets IDM parameters on its traffic class: not on the TrafficVehicle of other scenarios
+            "other_vehicles_type": "sb3_latent_safe.envs.traffic_control.IntersectionTrafficVehicle",
+        }
 
     def _create_traffic_control(self) -> tuple[list[SignalController], list[Crosswalk]]:
         network = self.road.network

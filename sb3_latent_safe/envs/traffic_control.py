@@ -176,6 +176,13 @@ def closest_lane_index(network, position: np.ndarray, heading: float | None, hin
     return table.indexes[order[int(np.argmin(values))]]
 
 
+class IntersectionTrafficVehicle(TrafficVehicle):
+    """:class:`TrafficVehicle` for intersections. highway-env's ``IntersectionEnv`` writes its IDM parameters
+    (``DISTANCE_WANTED``, ``COMFORT_ACC_MAX``, ``COMFORT_ACC_MIN``) onto the class of its traffic at every reset: a
+    class of its own keeps them out of every other scenario's traffic, which otherwise drove differently once an
+    intersection had been built in the same process (a ScenarioMix, a test suite, an evaluation of several scenarios)."""
+
+
 class StopLineMarker(RoadObject):
     """An invisible, non-solid stopped 'vehicle' on a stop line that IDM traffic queues behind."""
 
