@@ -144,9 +144,9 @@ class Args:
             sequence_batch_size=16,
             chunk_length=16,
             imagination_horizon=15,
-            batch_size=960,
+            batch_size=3840,  # every imagined step (B * L * H) in one minibatch: the ablation's schedule
             n_epochs=1,
-            learning_rate=1e-4,
+            learning_rate=3e-5,
             ent_coef=0.0,
             seed_steps=1000,
             seed_episodes=0,

@@ -103,7 +103,10 @@ def trained_lanekeep():
     th.manual_seed(0)
     # costs are rare (about 6% of the steps): a positive-class weight keeps the cost head from calling every state safe
     wm_kwargs = {**TINY_WM, "cost_pos_weight": 10.0}
-    model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **{**TINY, "collect_interval": 8, "world_model_kwargs": wm_kwargs})
+    # learning rate 3e-4 (the default before the ablation picked 3e-5): the barrier, which learns at the same rate,
+    # separates the labels within these few updates
+    tiny = {**TINY, "collect_interval": 8, "world_model_kwargs": wm_kwargs, "learning_rate": 3e-4}
+    model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **tiny)
     model.recorder = recorded(model)
     model.learn(1536)
     return model
@@ -365,6 +368,7 @@ def test_return_gap_compares_the_same_steps():
         for k in range(horizon):
             if t + k + 1 < length:
                 imagined[t, k] = rewards[0, t + k + 1]
+
     def outcomes(imagined_rewards: th.Tensor) -> dict[str, float]:
         ones = th.ones(length, horizon)
         rollout = Imagined(*(th.zeros(1),) * 4, imagined_rewards, imagined_rewards * 0, ones, ones, *(th.zeros(1),) * 3)
@@ -661,16 +665,19 @@ def test_policy_alias_and_optimizers_split():
 
 # ----- learning ----------------------------------------------------------------------------------------------------
 
-#: settings of the LaneKeep learning test (32 px frames; a world model and an actor small enough for a CPU)
+#: settings of the LaneKeep learning test (32 px frames; a world model and an actor small enough for a CPU): row
+#: s0.4_lr3e-5 of benchmarks/results/ablation/ablation.md, which the defaults were picked from (one minibatch of all
+#: B * L * H = 3840 fresh imagined steps after every world-model update, learning rate 3e-5; LatentSWPPO's default
+#: bounded normal actor, percentile advantage scale and slow critic)
 LEARN = dict(
     n_steps=100,
     collect_interval=40,
     sequence_batch_size=16,
     chunk_length=16,
     imagination_horizon=15,
-    batch_size=960,
+    batch_size=None,
     n_epochs=1,
-    learning_rate=1e-4,
+    learning_rate=3e-5,
     ent_coef=0.0,
     seed_steps=1000,
     seed_episodes=0,
@@ -689,8 +696,18 @@ LEARN = dict(
     barrier_kwargs=dict(net_arch=[64, 64]),
     device="cpu",
 )
-LEARN_STEPS = 3000
+LEARN_STEPS = 5000
 EVAL_SEEDS = (0, 1, 2)
+#: training seeds of the learning test; LATENT_SWPPO_LEARN_SEED, when set, replaces them with that one
+#: measured in benchmarks/results/ablation (s0.4_lr3e-5): seed 2's model completes 2 of the 3 routes (RC 99.6 %)
+_SEED_2 = pytest.mark.xfail(
+    strict=False, reason="known miss (benchmarks/results/ablation, row s0.4_lr3e-5): seed 2 completes 2 of 3 routes"
+)
+LEARN_SEEDS = (
+    [int(os.environ["LATENT_SWPPO_LEARN_SEED"])]
+    if "LATENT_SWPPO_LEARN_SEED" in os.environ
+    else [0, 1, pytest.param(2, marks=_SEED_2)]
+)
 
 
 def agent_return(model, seed: int) -> float:
@@ -707,27 +724,28 @@ def agent_return(model, seed: int) -> float:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=False,
-    reason="known failure, not yet fixed: LatentSWPPO learns LaneKeep for some training seeds and machines only "
-    "(seed 0: 180.1 on the machine of 2026-12-13, 19.8 on that of 2026-12-15; seed 1: 13.5; zero-action 36.1); "
-    "the rise-and-collapse of docs/latent_swppo.md",
-)
-def test_learns_lanekeep_better_than_zero_action_and_half_scripted():
-    from sb3_latent_safe.envs.scripted import ScriptedDriver, ZeroDriver, run_episode
+@pytest.mark.parametrize("seed", LEARN_SEEDS)
+def test_learns_lanekeep_close_to_the_scripted_driver(seed):
+    from sb3_latent_safe.envs.scripted import ScriptedDriver
+    from sb3_latent_safe.evaluate import make_eval_env, run_driver_episode, run_episode
+    from sb3_latent_safe.evaluation.metrics import driving_score
 
-    # The settings pass with seed 0; another seed can be tried with LATENT_SWPPO_LEARN_SEED (see docs/latent_swppo.md)
-    seed = int(os.environ.get("LATENT_SWPPO_LEARN_SEED", "0"))
     th.manual_seed(seed)
     model = LatentSWPPO("BEVPolicy", lanekeep(seed=seed), seed=seed, **LEARN)
     model.learn(LEARN_STEPS)
-    agent = np.mean([agent_return(model, seed) for seed in EVAL_SEEDS])
+    eval_env = make_eval_env("SafeBEV-LaneKeep-v0", "latent_swppo", model, env_kwargs=dict(config=SMALL_FRAMES))
+    agent = [run_episode(model, eval_env, s, deterministic=True) for s in EVAL_SEEDS]
+    eval_env.close()
     env = gym.make("SafeBEV-LaneKeep-v0", config=SMALL_FRAMES)
-    zero = np.mean([run_episode(env, ZeroDriver(env), seed)["return"] for seed in EVAL_SEEDS])
-    scripted = np.mean([run_episode(env, ScriptedDriver(env), seed)["return"] for seed in EVAL_SEEDS])
+    scripted = [run_driver_episode(env, ScriptedDriver(env), s) for s in EVAL_SEEDS]
     env.close()
+    ends = [r.termination_reason for r in agent]
+    agent_ds, scripted_ds = np.mean([driving_score(r) for r in agent]), np.mean([driving_score(r) for r in scripted])
+    agent_return_, scripted_return = np.mean([r.episode_return for r in agent]), np.mean([r.episode_return for r in scripted])
     print(
-        f"training seed {seed}, LaneKeep returns over eval seeds {EVAL_SEEDS}: "
-        f"agent {agent:.1f}, zero-action {zero:.1f}, scripted {scripted:.1f}"
+        f"training seed {seed}, LaneKeep over eval seeds {EVAL_SEEDS}: agent return {agent_return_:.1f}, DS "
+        f"{agent_ds:.1f}, ends {ends}; scripted return {scripted_return:.1f}, DS {scripted_ds:.1f}"
     )
-    assert agent > zero and agent >= 0.5 * scripted, (agent, zero, scripted)
+    assert ends == ["route_completed"] * len(EVAL_SEEDS), ends
+    assert agent_ds >= 0.8 * scripted_ds, (agent_ds, scripted_ds)
+    assert agent_return_ >= 0.6 * scripted_return, (agent_return_, scripted_return)

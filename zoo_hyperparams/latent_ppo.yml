@@ -10,6 +10,10 @@
 # barrier_coef is 0 (the ablation); the barrier is still trained as a probe with the same eta and alpha. --optimize
 # never samples them (sb3_latent_safe/zoo/samplers.py).
 #
+# Actor and schedule: LatentSWPPO's defaults, picked by benchmarks/results/ablation (docs/latent_swppo.md): the
+# bounded normal actor (DreamerV3's), the percentile advantage scale, a slow critic, and one PPO minibatch of fresh
+# imagination per world-model update (batch_size left to its default, every imagined step) at learning rate 3e-5.
+#
 # Episode cost in the logs: rl_zoo3 wraps envs in SB3's Monitor (no cost); CostMonitor outside it adds `c` to the
 # episode info, ZooEpisodeCostCallback logs rollout/ep_cost_mean and rollout/cost_rate and sums the run up.
 
@@ -26,9 +30,8 @@ default: &latent_cpu
   sequence_batch_size: 8
   chunk_length: 16
   imagination_horizon: 15
-  batch_size: 960
   n_epochs: 1
-  learning_rate: 0.0001
+  learning_rate: 0.00003
   ent_coef: 0.0
   buffer_size: 50000
   barrier_coef: 0.0

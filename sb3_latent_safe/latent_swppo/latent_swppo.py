@@ -109,7 +109,8 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
         action space and ``info["cost"]`` on every step; a single gym env gets a ``CostMonitor``
     :param learning_rate: learning rate of the actor-critic and the barrier (a float or a schedule)
     :param n_steps: real env steps per env per iteration (Algorithm 1's ``T / R``)
-    :param batch_size: PPO minibatch size over imagined steps
+    :param batch_size: PPO minibatch size over imagined steps; None (default): all of an update's imagined steps in one
+        minibatch, so that every actor step sees fresh imagination (the schedule benchmarks/results/ablation picked)
     :param n_epochs: PPO epochs over each update's imagined steps
     :param gamma: discount factor (times the continuation head in imagination)
     :param gae_lambda: GAE lambda (Eq. 14 with lambda)
@@ -173,10 +174,10 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
         self,
         policy: str | type[BEVPolicy],
         env: GymEnv | str | None,
-        learning_rate: float | Schedule = 3e-4,
+        learning_rate: float | Schedule = 3e-5,
         n_steps: int = 500,
-        batch_size: int = 1920,
-        n_epochs: int = 2,
+        batch_size: int | None = None,
+        n_epochs: int = 1,
         gamma: float = 0.99,
         gae_lambda: float = 0.95,
         clip_range: float | Schedule = 0.2,
@@ -306,8 +307,8 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
             f"chunk_length must be an integer >= 2 (the world model learns transitions), got {self.chunk_length!r}",
         )
         _check(
-            isinstance(self.batch_size, (int, np.integer)) and self.batch_size >= 2,
-            f"batch_size must be an integer >= 2 (advantages are normalised per minibatch), got {self.batch_size!r}",
+            self.batch_size is None or (isinstance(self.batch_size, (int, np.integer)) and self.batch_size >= 2),
+            f"batch_size must be an integer >= 2 or None (one minibatch of every imagined step), got {self.batch_size!r}",
         )
         _check(
             isinstance(self.buffer_size, (int, np.integer)) and self.buffer_size >= self.chunk_length,
@@ -373,12 +374,12 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
                 f"{type(self).__name__} needs uint8 image observations (C, H, W); the env gives {space}",
             )
         n_imagined = self.sequence_batch_size * self.chunk_length * self.imagination_horizon
-        if self.batch_size > n_imagined:
+        if self.batch_size is not None and self.batch_size > n_imagined:
             raise ValueError(
                 f"batch_size ({self.batch_size}) exceeds the imagined steps per update, sequence_batch_size * chunk_length "
                 f"* imagination_horizon = {n_imagined}: lower batch_size"
             )
-        if n_imagined % self.batch_size:
+        elif self.batch_size is not None and n_imagined % self.batch_size:
             warnings.warn(
                 f"batch_size ({self.batch_size}) does not divide the {n_imagined} imagined steps per update: the last "
                 "minibatch of each epoch is smaller",
@@ -739,6 +740,10 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
         b_states = th.cat([b_prev, barrier(next_features.detach())])  # (2N,): classification terms, no actor path
         return barrier_loss(b_states, unsafe, b_prev, b_next, self.eta, self.alpha)
 
+    def _minibatch_size(self) -> int:
+        """``batch_size``, or every imagined step of an update when it is None."""
+        return self.batch_size or self.sequence_batch_size * self.chunk_length * self.imagination_horizon
+
     def _policy_step(
         self, data: ImaginationBufferSamples, clip_range: float, clip_range_vf: float | None, logs: dict[str, list[float]]
     ) -> bool:
@@ -813,7 +818,7 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
             )
             continue_training = True
             for _epoch in range(self.n_epochs):
-                for data in buffer.get(self.batch_size):
+                for data in buffer.get(self._minibatch_size()):
                     continue_training = self._policy_step(data, clip_range, clip_range_vf, logs)
                     if not continue_training:
                         break
