@@ -21,19 +21,14 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.env_util import is_wrapped
-from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.utils import explained_variance
 from stable_baselines3.common.vec_env import VecEnv
-from stable_baselines3.common.vec_env.patch_gym import _patch_env
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_latent_safe.common.callbacks import with_episode_cost_callback
+from sb3_latent_safe.common.cost_aware import CostAwareMixin
 from sb3_latent_safe.common.cost_rollout_buffer import CostRolloutBuffer, CostRolloutBufferSamples
-from sb3_latent_safe.common.monitor import CostMonitor, step_cost
+from sb3_latent_safe.common.monitor import step_cost
 from sb3_latent_safe.common.persistence import PersistenceMixin
 from sb3_latent_safe.common.validation import InputCheckMixin
 
@@ -92,7 +87,7 @@ def ppo_loss(
     }
 
 
-class CostPPO(PersistenceMixin, InputCheckMixin, PPO):
+class CostPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
     """
     PPO with the cost plumbing of the module docstring; not meant to be used on its own (it trains like PPO).
 
@@ -134,19 +129,6 @@ class CostPPO(PersistenceMixin, InputCheckMixin, PPO):
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_running_episode_cost", "_rollout_episode_costs"]
-
-    @staticmethod
-    def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
-        # As SB3's, but a single env gets a CostMonitor, so rollout/ep_cost_mean is logged without extra setup.
-        if not isinstance(env, VecEnv) and monitor_wrapper:
-            env = _patch_env(env)
-            if not is_wrapped(env, Monitor):
-                env = CostMonitor(env)
-        return OnPolicyAlgorithm._wrap_env(env, verbose, monitor_wrapper)
-
-    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
-        # rollout/ep_cost_mean and rollout/cost_rate beside ep_rew_mean, unless the caller already logs them
-        return super()._init_callback(with_episode_cost_callback(callback), progress_bar)
 
     # ----- collection ---------------------------------------------------------------------------------------------
 

@@ -38,21 +38,18 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.env_util import is_wrapped
-from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import FloatSchedule, explained_variance
 from stable_baselines3.common.vec_env import VecEnv
-from stable_baselines3.common.vec_env.patch_gym import _patch_env
 from torch import nn
 
 from sb3_latent_safe.common.barrier import BarrierLoss, barrier_loss, unsafe_labels
 from sb3_latent_safe.common.buffers import SequenceReplayBuffer
-from sb3_latent_safe.common.callbacks import with_episode_cost_callback
+from sb3_latent_safe.common.cost_aware import CostAwareMixin
 from sb3_latent_safe.common.imagination_buffer import ImaginationBuffer, ImaginationBufferSamples
-from sb3_latent_safe.common.monitor import CostMonitor, step_cost
+from sb3_latent_safe.common.monitor import step_cost
 from sb3_latent_safe.common.persistence import PersistenceMixin, atomic_write
 from sb3_latent_safe.common.type_aliases import SequenceBatch
 from sb3_latent_safe.common.validation import InputCheckMixin
@@ -95,7 +92,7 @@ def _check(condition: bool, message: str) -> None:
         raise ValueError(message)
 
 
-class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
+class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
     """
     State-wise safe PPO with latent dynamics (Wang & Wang, Sensors 2024, Algorithm 1; see the module docstring).
 
@@ -386,15 +383,6 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
                 stacklevel=4,
             )
 
-    @staticmethod
-    def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
-        # As SB3's, but a single env gets a CostMonitor, so rollout/ep_cost_mean is logged without extra setup.
-        if not isinstance(env, VecEnv) and monitor_wrapper:
-            env = _patch_env(env)
-            if not is_wrapped(env, Monitor):
-                env = CostMonitor(env)
-        return OnPolicyAlgorithm._wrap_env(env, verbose, monitor_wrapper)
-
     def _setup_model(self) -> None:
         # Checked here rather than in __init__ so that load() checks the saved hyperparameters too.
         self._check_arguments()
@@ -490,10 +478,6 @@ class LatentSWPPO(PersistenceMixin, InputCheckMixin, PPO):
                 buffer.add_reset(obs[~present], envs[~present])
             self._latent, self._prev_actions = self.policy.initial_state(self.env.num_envs)
         return result
-
-    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
-        # rollout/ep_cost_mean and rollout/cost_rate beside ep_rew_mean, unless the caller already logs them
-        return super()._init_callback(with_episode_cost_callback(callback), progress_bar)
 
     def _in_seed_phase(self) -> bool:
         return self.replay_buffer.size() < self.seed_steps or self._finished_episodes < self.seed_episodes
