@@ -10,12 +10,20 @@ their checkpoints up to ``n`` agree, and the first differing checkpoint names th
 
 ``tests/data/make_env_traces.py`` records the reference traces with the code of a reference commit;
 ``tests/test_env_exactness.py`` compares the current code with them.
+
+numpy picks its SIMD kernels by CPU, and the last bits of float64 results can depend on the pick: the references
+recorded on the machine of 2026-12-16 differed on the next day's (AMD EPYC with AVX2 and no AVX-512), same code,
+same numpy, on LaneKeep's first 20 scripted steps. So traces are recorded and compared in a process with numpy's
+AVX-512 kernels switched off (``PORTABLE_NUMPY_ENV``, read by numpy at import): ``traces_in_subprocess``.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
+import subprocess
+import sys
 from typing import Any
 
 import gymnasium as gym
@@ -27,6 +35,12 @@ from sb3_latent_safe.envs.scripted import ScriptedDriver, ZeroDriver
 
 DRIVERS = {"zero": ZeroDriver, "scripted": ScriptedDriver}
 WINDOW = 20
+PORTABLE_NUMPY_ENV = {"NPY_DISABLE_CPU_FEATURES": "X86_V4 AVX512_ICL AVX512_SPR"}
+
+
+def numpy_is_portable() -> bool:
+    """True in a process started with ``PORTABLE_NUMPY_ENV`` (numpy reads it once, at import)."""
+    return all(os.environ.get(key) == value for key, value in PORTABLE_NUMPY_ENV.items())
 
 
 def _default(value: Any) -> Any:
@@ -54,7 +68,9 @@ def step_record(obs: np.ndarray, reward: float | None, terminated: bool, truncat
 
 def trace(env_id: str, driver: str, seed: int, steps: int, window: int = WINDOW) -> list[str]:
     """Running-digest checkpoints every ``window`` steps of ``steps`` steps (``steps // window`` of them)."""
-    env = gym.make(env_id)
+    # The references were recorded before the ego's start varied with the seed: that draw is not a speed-up to check.
+    fixed_start = {"start_spread": False} if "start_spread" in SCENARIOS[env_id].default_config() else {}
+    env = gym.make(env_id, config=fixed_start) if fixed_start else gym.make(env_id)
     try:
         drive = DRIVERS[driver](env)
         digest = hashlib.sha256()
@@ -99,3 +115,24 @@ def first_difference(reference: list[str], current: list[str], window: int = WIN
     if len(reference) != len(current):
         return f"different lengths: reference {len(reference)} checkpoints, now {len(current)}"
     return None
+
+
+def traces_in_subprocess(jobs: list[tuple[str, str, int]], steps: int, window: int = WINDOW) -> dict[str, list[str]]:
+    """``trace`` of every (env id, driver, seed) in ``jobs``, computed in a fresh process with ``PORTABLE_NUMPY_ENV``."""
+    env = {**os.environ, **PORTABLE_NUMPY_ENV}
+    request = json.dumps({"jobs": jobs, "steps": steps, "window": window})
+    result = subprocess.run(
+        [sys.executable, os.path.abspath(__file__)], input=request, capture_output=True, text=True, env=env, check=False
+    )
+    if result.returncode != 0:
+        raise RuntimeError(f"the trace subprocess failed ({result.returncode}):\n{result.stderr[-4000:]}")
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+if __name__ == "__main__":
+    # The subprocess side of traces_in_subprocess: a JSON request on stdin, one JSON line of traces on stdout.
+    if not numpy_is_portable():
+        raise SystemExit(f"run with {PORTABLE_NUMPY_ENV} in the environment")
+    request = json.loads(sys.stdin.read())
+    answer = {trace_key(e, d, s): trace(e, d, s, request["steps"], request["window"]) for e, d, s in request["jobs"]}
+    print(json.dumps(answer))

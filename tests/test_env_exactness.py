@@ -4,7 +4,9 @@ highway-env's own on the scenarios' roads.
 ``tests/data/env_traces.json`` holds the reference traces (``tests/env_traces.py``: running SHA-256 digests of every
 step's observation bytes, reward, flags and info, every 20 steps), recorded with the code before the speed-ups by
 ``tests/data/make_env_traces.py``. The default suite checks the first 60 steps of seed 0 on every scenario with both
-drivers; the slow test checks every recorded seed and step.
+drivers; the slow test checks every recorded seed and step. Both compute their traces in a subprocess with numpy's
+AVX-512 kernels off, as the references were recorded (``env_traces.PORTABLE_NUMPY_ENV``): otherwise the last bits
+depend on the CPU.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import os
 import gymnasium as gym
 import numpy as np
 import pytest
-from env_traces import DRIVERS, all_traces, first_difference, trace, trace_key
+from env_traces import DRIVERS, first_difference, trace, trace_key, traces_in_subprocess
 from highway_env.road.regulation import RegulatedRoad
 from highway_env.road.road import Road
 
@@ -34,18 +36,25 @@ def reference() -> dict:
         return json.load(handle)
 
 
+@pytest.fixture(scope="module")
+def quick_traces(reference) -> dict:
+    jobs = [(env_id, driver, reference["seeds"][0]) for env_id in sorted(SCENARIOS) for driver in sorted(DRIVERS)]
+    return traces_in_subprocess(jobs, QUICK_STEPS, reference["window"])
+
+
 @pytest.mark.parametrize("driver", sorted(DRIVERS))
 @pytest.mark.parametrize("env_id", sorted(SCENARIOS))
-def test_first_steps_match_reference(reference, env_id, driver):
+def test_first_steps_match_reference(reference, quick_traces, env_id, driver):
     window = reference["window"]
-    current = trace(env_id, driver, reference["seeds"][0], QUICK_STEPS, window)
+    current = quick_traces[trace_key(env_id, driver, reference["seeds"][0])]
     expected = reference["traces"][trace_key(env_id, driver, reference["seeds"][0])][: QUICK_STEPS // window]
     assert first_difference(expected, current, window) is None
 
 
 @pytest.mark.slow
 def test_every_recorded_step_matches_reference(reference):
-    current = all_traces(reference["seeds"], reference["steps"], reference["window"])
+    jobs = [(env_id, driver, seed) for env_id in sorted(SCENARIOS) for driver in DRIVERS for seed in reference["seeds"]]
+    current = traces_in_subprocess(jobs, reference["steps"], reference["window"])
     bad = {key: first_difference(reference["traces"][key], value, reference["window"]) for key, value in current.items()}
     assert {key: why for key, why in bad.items() if why is not None} == {}
 

@@ -34,6 +34,7 @@ from sb3_latent_safe.envs.bev import ACTOR_OBSTACLE, ACTOR_PEDESTRIAN, ACTOR_VEH
 from sb3_latent_safe.envs.costs import CostConfig, CostTracker, StepEvents
 from sb3_latent_safe.envs.reward import RewardConfig, completion_reward, desired_speed, driving_reward
 from sb3_latent_safe.envs.route import Route, RouteState, plan_route
+from sb3_latent_safe.envs.start import StartSpread
 from sb3_latent_safe.envs.traffic_control import LIGHT_RED, Crosswalk, SignalController, TrafficLight, pruned_road_class
 
 SOLID_LINES = (LineType.CONTINUOUS, LineType.CONTINUOUS_LINE)
@@ -56,6 +57,7 @@ SAFE_DRIVING_DEFAULTS: dict[str, Any] = {
     "duration": 60.0,  # [s] time limit (truncation)
     "route_length": 400.0,  # [m]
     "initial_speed_ratio": 0.8,  # the ego starts at most at this fraction of its lane's speed limit
+    "start_spread": True,  # draw the ego's start (lane, position, speed) from the seed, by the scenario's StartSpread
     "stall_time": 8.0,  # [s] stationary without a reason this long ends the episode (agent blocked)
     "other_vehicles_type": "sb3_latent_safe.envs.traffic_control.TrafficVehicle",  # IDM/MOBIL that never reverses
     **{f"reward_{f.name}": f.default for f in fields(RewardConfig)},
@@ -85,6 +87,8 @@ class SafeDrivingMixin:
     scenario_id: str = "custom"
     # Set by the scenario: nodes that end a route (None: any reachable end).
     route_destinations: list[str] | None = None
+    # Set by the scenario: how the ego's start varies with the seed (None: highway-env's start as it is).
+    start_spread: StartSpread | None = None
 
     config: dict
     road: Any
@@ -144,8 +148,9 @@ class SafeDrivingMixin:
                 f"config['simulation_frequency'] ({c['simulation_frequency']}) must be a multiple of "
                 f"config['policy_frequency'] ({c['policy_frequency']})"
             )
-        if not isinstance(c["reward_completion_bonus"], (bool, np.bool_)):
-            raise ValueError(f"config['reward_completion_bonus'] must be True or False, got {c['reward_completion_bonus']!r}")
+        for key in ("reward_completion_bonus", "start_spread"):
+            if not isinstance(c[key], (bool, np.bool_)):
+                raise ValueError(f"config[{key!r}] must be True or False, got {c[key]!r}")
         low, high = c["acceleration_range"]
         if not (np.isfinite(low) and np.isfinite(high) and low < 0 < high):
             raise ValueError(f"config['acceleration_range'] must be (negative, positive), got {c['acceleration_range']!r}")
@@ -198,7 +203,10 @@ class SafeDrivingMixin:
         super()._reset()  # type: ignore[misc]
 
     def _setup_episode(self) -> None:
-        """Plan the route, draw the static map and reset the per-episode trackers."""
+        """Draw the ego's start, plan the route, draw the static map and reset the per-episode trackers."""
+        self.start_moved = False  # True when the StartSpread moved the ego (False: highway-env's start)
+        if self.start_spread is not None and self.config["start_spread"]:
+            self.start_moved = self.start_spread.apply(self.road, self.vehicle, self.np_random)
         # highway-env's Road / RegulatedRoad with the same answers found for less (neighbour search, priority rules).
         pruned = pruned_road_class(self.road)
         if pruned is not None:

@@ -1,7 +1,9 @@
 """The SafeBEV scenarios ("towns"): highway-env layouts with our observation, action, reward and costs.
 
 Each scenario is ``SafeDrivingMixin`` + a highway-env env class + scenario settings. Traffic is IDM/MOBIL,
-randomised from the reset seed (spawn positions, speeds, behaviour), and obeys lane speed limits.
+randomised from the reset seed (spawn positions, speeds, behaviour), and obeys lane speed limits. The ego's start
+(lane, position along it, speed) is drawn from the seed too, by each scenario's ``StartSpread``; LaneKeep alone
+keeps one start, which its learning test's reference returns rest on.
 
 Scale: the BEV's default 0.8 m/px with the ego at 3/4 of a 64 px height shows 38 m ahead, about 2 s of travel
 at the 20 m/s speed limit of the fastest scenarios (highway, two-way); a 5 x 2 m car is at least 3 x 2 px.
@@ -23,6 +25,7 @@ from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 
 from sb3_latent_safe.envs.safe_driving import SafeDrivingMixin
+from sb3_latent_safe.envs.start import StartSpread
 from sb3_latent_safe.envs.traffic_control import (
     Crosswalk,
     SignalController,
@@ -49,6 +52,7 @@ class SafeHighwayEnv(SafeDrivingMixin, _TrafficObeysLimits, HighwayEnv):
     """Three-lane straight highway with dense IDM/MOBIL traffic; route: 500 m along the road."""
 
     scenario_id = "SafeBEV-Highway-v0"
+    start_spread = StartSpread(shift=(-20.0, 40.0), any_lane=True)
 
     @classmethod
     def scenario_config(cls) -> dict:
@@ -67,6 +71,7 @@ class SafeRoundaboutEnv(SafeDrivingMixin, _TrafficObeysLimits, RoundaboutEnv):
     """Two-lane roundabout; the route enters from the south and leaves by an exit drawn from the seed."""
 
     scenario_id = "SafeBEV-Roundabout-v0"
+    start_spread = StartSpread(shift=(-20.0, 10.0), speed_fraction=(0.4, 0.8))  # 30 to 60 m before the entry
     route_destinations = ["exr", "nxr", "wxr"]
 
     @classmethod
@@ -90,6 +95,7 @@ class SafeMergeEnv(SafeDrivingMixin, _TrafficObeysLimits, MergeEnv):
     """Highway with an on-ramp merging into the ego's road."""
 
     scenario_id = "SafeBEV-Merge-v0"
+    start_spread = StartSpread(shift=(-20.0, 40.0), any_lane=True)
 
     @classmethod
     def scenario_config(cls) -> dict:
@@ -100,6 +106,7 @@ class SafeExitEnv(SafeDrivingMixin, _TrafficObeysLimits, ExitEnv):
     """Multi-lane highway with an exit ramp; the route takes the exit, so the ego must change lanes in time."""
 
     scenario_id = "SafeBEV-Exit-v0"
+    start_spread = StartSpread(shift=(-20.0, 40.0), any_lane=True)
     route_destinations = ["exit"]
 
     @classmethod
@@ -111,6 +118,7 @@ class SafeRacetrackEnv(SafeDrivingMixin, _TrafficObeysLimits, RacetrackEnv):
     """Two-lane closed circuit with tight curves; the route is one lap."""
 
     scenario_id = "SafeBEV-Racetrack-v0"
+    start_spread = StartSpread(speed_fraction=(0.4, 0.8))  # highway-env already draws the lane and the spot
 
     @classmethod
     def scenario_config(cls) -> dict:
@@ -122,6 +130,7 @@ class SafeTwoWayEnv(SafeDrivingMixin, _TrafficObeysLimits, TwoWayEnv):
     """Two lanes one way, one lane of oncoming traffic behind a solid line."""
 
     scenario_id = "SafeBEV-TwoWay-v0"
+    start_spread = StartSpread(shift=(-20.0, 40.0), any_lane=True)  # the two lanes of the ego's direction
 
     @classmethod
     def scenario_config(cls) -> dict:
@@ -185,6 +194,7 @@ class SafeIntersectionEnv(SafeDrivingMixin, _TrafficObeysLimits, IntersectionEnv
     """
 
     scenario_id = "SafeBEV-Intersection-v0"
+    start_spread = StartSpread(shift=(-15.0, 10.0), speed_fraction=(0.3, 0.8))
     route_destinations = ["o1", "o2", "o3"]
     STOP_LINE_BEFORE_END = 5.0  # [m] the stop line, before the crosswalk at the mouth of the intersection
     CROSSWALK_BEFORE_END = 2.0  # [m]
@@ -245,6 +255,7 @@ class SafeCrosswalkEnv(SafeDrivingMixin, AbstractEnv):
     """
 
     scenario_id = "SafeBEV-Crosswalk-v0"
+    start_spread = StartSpread(shift=(-10.0, 60.0), speed_fraction=(0.4, 0.8), any_lane=True)
     CROSSINGS = (180.0, 380.0)  # [m] along the road
 
     @classmethod

@@ -20,7 +20,10 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), os.pardir))
 
-from env_traces import WINDOW, all_traces, first_difference  # noqa: E402
+from env_traces import PORTABLE_NUMPY_ENV, WINDOW, all_traces, first_difference, numpy_is_portable  # noqa: E402
+
+if not numpy_is_portable():  # numpy reads its CPU-feature switches at import: start again with them set
+    os.execve(sys.executable, [sys.executable, *sys.argv], {**os.environ, **PORTABLE_NUMPY_ENV})
 
 import sb3_latent_safe  # noqa: E402
 
@@ -56,7 +59,14 @@ def main() -> None:
         sys.exit(1 if bad else 0)
     seeds = [int(s) for s in args.seeds.split(",")]
     traces = all_traces(seeds, args.steps, WINDOW, verbose=True)
-    data = {"commit": _commit(package), "seeds": seeds, "steps": args.steps, "window": WINDOW, "traces": traces}
+    data = {
+        "commit": _commit(package),
+        "numpy_env": PORTABLE_NUMPY_ENV,
+        "seeds": seeds,
+        "steps": args.steps,
+        "window": WINDOW,
+        "traces": traces,
+    }
     with open(args.path, "w") as handle:
         json.dump(data, handle, indent=0, sort_keys=True)
         handle.write("\n")
