@@ -19,7 +19,7 @@ from sb3_latent_safe.common.barrier import BARRIER_TERMS, BarrierNetwork, barrie
 from sb3_latent_safe.common.distributions import location
 from sb3_latent_safe.common.imagination_buffer import ImaginationBuffer, ImaginationBufferSamples
 from sb3_latent_safe.common.monitor import make_cost_vec_env
-from sb3_latent_safe.common.world_model import LOSS_TERMS, RSSMState
+from sb3_latent_safe.common.world_model import LOSS_TERMS, RSSMState, WorldModelConfig
 from sb3_latent_safe.latent_swppo import BEVPolicy
 from sb3_latent_safe.latent_swppo.imagination import Imagined, discounted_outcomes
 
@@ -633,6 +633,7 @@ def test_barrier_loss_function():
         ("batch_size", 10_000),
         ("world_model_kwargs", {"belief_sise": 10}),
         ("world_model_kwargs", {"preset": "huge"}),
+        ("world_model_kwargs", {"preset": WorldModelConfig(), "belief_sise": 10}),
         ("use_sde", True),
     ],
 )
@@ -661,6 +662,26 @@ def test_policy_alias_and_optimizers_split():
     assert not actor_ids & world_ids and not actor_ids & barrier_ids and not world_ids & barrier_ids
     assert {id(p) for g in model.policy.world_model_optimizer.param_groups for p in g["params"]} == world_ids
     assert {id(p) for g in model.policy.barrier_optimizer.param_groups for p in g["params"]} == barrier_ids
+
+
+@pytest.mark.parametrize("algo", [LatentSWPPO, LatentPPO])
+def test_tensorboard_run_is_named_after_the_algorithm(monkeypatch, algo):
+    # tensorboard is not installed here: record the run name that learn() hands to SB3's logger set-up
+    from stable_baselines3.common import utils
+
+    names = []
+    configure_logger = utils.configure_logger
+
+    def recording(verbose, tensorboard_log, tb_log_name, reset_num_timesteps=True):
+        names.append(tb_log_name)
+        return configure_logger(verbose, tensorboard_log, tb_log_name, reset_num_timesteps)
+
+    monkeypatch.setattr(utils, "configure_logger", recording)
+    model = algo("BEVPolicy", lanekeep(), **TINY)
+    model.learn(0)
+    model.learn(0, tb_log_name="mine")
+    assert names == [algo.__name__, "mine"]
+    assert algo.default_tb_log_name == algo.__name__
 
 
 # ----- learning ----------------------------------------------------------------------------------------------------

@@ -147,6 +147,12 @@ def test_presets_and_overrides():
         LatentWorldModel(obs_space(), ACT_SPACE, beleif_size=3)
     with pytest.raises(ValueError, match="unknown world-model preset 'huge'"):
         LatentWorldModel(obs_space(), ACT_SPACE, preset="huge")
+    # one resolver for a preset name and a config: the same check of the override names
+    assert WorldModelConfig.resolve("paper", belief_size=64) == WorldModelConfig.from_preset("paper", belief_size=64)
+    assert WorldModelConfig.resolve(WorldModelConfig(), state_size=5) == WorldModelConfig(state_size=5)
+    for preset in ("default", WorldModelConfig()):
+        with pytest.raises(TypeError, match="unknown world-model arguments \\['beleif_size'\\]"):
+            LatentWorldModel(obs_space(), ACT_SPACE, preset, beleif_size=3)
     with pytest.raises(ValueError, match="loss_scales has unknown keys"):
         WorldModelConfig(loss_scales={"image": 1.0})
     with pytest.raises(ValueError, match="multiples of 2\\*\\*len\\(encoder_channels\\) = 16"):

@@ -25,7 +25,6 @@ plain policy gradient on imagined advantages, as in the Dreamer agents.
 """
 
 import contextlib
-import dataclasses
 import io
 import pathlib
 import warnings
@@ -160,6 +159,8 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"BEVPolicy": BEVPolicy}
     #: whether ``L_b`` reaches the actor; LatentPPO sets it to False
     barrier_to_actor: ClassVar[bool] = True
+    #: the TensorBoard run name of ``learn()`` when none is given (as SB3's own algorithms, the class name)
+    default_tb_log_name: ClassVar[str] = "LatentSWPPO"
     #: EMA rate of the percentile return scale (DreamerV3: 0.01)
     RETURN_SCALE_RATE: ClassVar[float] = 0.01
 
@@ -355,13 +356,8 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
                 isinstance(self.rollout_buffer_class, type) and issubclass(self.rollout_buffer_class, ImaginationBuffer),
                 f"rollout_buffer_class must be ImaginationBuffer or a subclass, got {self.rollout_buffer_class!r}",
             )
-        wm_kwargs = dict(self.world_model_kwargs)
-        preset = wm_kwargs.pop("preset", "default")
         try:
-            if isinstance(preset, WorldModelConfig):
-                dataclasses.replace(preset, **wm_kwargs)
-            else:
-                WorldModelConfig.from_preset(preset, **wm_kwargs)
+            WorldModelConfig.resolve(**self.world_model_kwargs)
         except (TypeError, ValueError) as error:
             raise ValueError(f"world_model_kwargs: {error}") from error
         space = getattr(self, "observation_space", None)
@@ -830,15 +826,16 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         total_timesteps: int,
         callback: MaybeCallback = None,
         log_interval: int = 1,
-        tb_log_name: str = "LatentSWPPO",
+        tb_log_name: str | None = None,
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfLatentSWPPO:
+        """PPO's ``learn``; ``tb_log_name=None`` names the TensorBoard run :attr:`default_tb_log_name`."""
         return super().learn(
             total_timesteps=total_timesteps,
             callback=callback,
             log_interval=log_interval,
-            tb_log_name=tb_log_name,
+            tb_log_name=self.default_tb_log_name if tb_log_name is None else tb_log_name,
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,
         )
@@ -882,26 +879,9 @@ class LatentPPO(LatentSWPPO):
     """
 
     barrier_to_actor: ClassVar[bool] = False
+    default_tb_log_name: ClassVar[str] = "LatentPPO"
 
     def __init__(
         self, policy: str | type[BEVPolicy], env: GymEnv | str | None, *args: Any, barrier_coef: float = 0.0, **kwargs: Any
     ):
         super().__init__(policy, env, *args, barrier_coef=barrier_coef, **kwargs)
-
-    def learn(
-        self: SelfLatentSWPPO,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        log_interval: int = 1,
-        tb_log_name: str = "LatentPPO",
-        reset_num_timesteps: bool = True,
-        progress_bar: bool = False,
-    ) -> SelfLatentSWPPO:
-        return super().learn(
-            total_timesteps=total_timesteps,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
-        )

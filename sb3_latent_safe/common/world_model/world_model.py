@@ -124,11 +124,30 @@ class WorldModelConfig:
         """
         if preset not in PRESETS:
             raise ValueError(f"unknown world-model preset {preset!r}; choose one of {list(PRESETS)}")
+        cls._check_names(overrides)
+        return cls(**{**PRESETS[preset], **overrides})
+
+    @classmethod
+    def resolve(cls, preset: "str | WorldModelConfig" = "default", **overrides: Any) -> "WorldModelConfig":
+        """
+        The one resolver of a world-model ``preset`` argument: :class:`LatentWorldModel` builds its config with it, and
+        the latent algorithms check their ``world_model_kwargs`` with it.
+
+        :param preset: a key of :data:`PRESETS`, or a :class:`WorldModelConfig` to start from
+        :param overrides: any field of this class
+        :return: the preset's config (or a copy of the given one) with ``overrides`` applied
+        """
+        if isinstance(preset, WorldModelConfig):
+            cls._check_names(overrides)
+            return dataclasses.replace(preset, **overrides)
+        return cls.from_preset(preset, **overrides)
+
+    @classmethod
+    def _check_names(cls, overrides: dict[str, Any]) -> None:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(overrides) - names
         if unknown:
             raise TypeError(f"unknown world-model arguments {sorted(unknown)}; valid ones are {sorted(names)}")
-        return cls(**{**PRESETS[preset], **overrides})
 
 
 #: ``paper``: the sizes of section 5.2 (ReLU, no LayerNorm). ``default`` (the field defaults above): 4x narrower convs
@@ -192,10 +211,7 @@ class LatentWorldModel(nn.Module):
             raise TypeError(f"observation_space must have dtype uint8, got {observation_space.dtype}")
         if not isinstance(action_space, spaces.Box) or len(action_space.shape) != 1:
             raise ValueError(f"action_space must be a 1-D Box, got {action_space}")
-        if isinstance(preset, WorldModelConfig):
-            config = dataclasses.replace(preset, **overrides)
-        else:
-            config = WorldModelConfig.from_preset(preset, **overrides)
+        config = WorldModelConfig.resolve(preset, **overrides)
         self.config = config
         self.observation_space = observation_space
         self.action_space = action_space
