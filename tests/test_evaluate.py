@@ -198,6 +198,16 @@ def test_models_evaluated_in_separate_calls_into_one_csv_are_separate_runs(model
     assert "PPO: 2 run(s)" in (tmp_path / "PPO.md").read_text()
 
 
+def test_old_module_forwards_to_the_cli_module():
+    # the CLI lives in sb3_latent_safe/evaluation/cli.py; sb3_latent_safe.evaluate (the command's name) forwards to it
+    from sb3_latent_safe import evaluate
+    from sb3_latent_safe.evaluation import cli
+
+    assert evaluate.__all__ == cli.__all__
+    for name in [*cli.__all__, "run_driver_episode", "EVAL_SEED_BASE"]:
+        assert getattr(evaluate, name) is getattr(cli, name), name
+
+
 def test_scenario_sets():
     assert resolve_scenarios(["train"]) == list(TRAIN_MIX)
     assert resolve_scenarios(["test"]) == list(TEST_MIX)
