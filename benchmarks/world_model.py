@@ -37,7 +37,9 @@ from stable_baselines3.common.utils import get_device
 from sb3_latent_safe.common.buffers import SequenceReplayBuffer
 from sb3_latent_safe.common.type_aliases import SequenceBatch
 from sb3_latent_safe.common.world_model import LatentWorldModel, binary_iou, roc_auc
-from sb3_latent_safe.common.world_model.synthetic import SyntheticBEVEnv, record_rows
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+from synthetic_env import SyntheticBEVEnv, record_rows  # noqa: E402  (tests/synthetic_env.py)
 
 
 @dataclass
@@ -197,7 +199,7 @@ def _record(args: Args) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], s
     else:
         env = SyntheticBEVEnv()
         rows = [record_rows(env, args.train_steps, args.seed), record_rows(env, args.test_steps, args.seed + 10_000)]
-        source = "synthetic generator (sb3_latent_safe.common.world_model.synthetic.SyntheticBEVEnv), smooth random driver"
+        source = "synthetic generator (tests/synthetic_env.py: SyntheticBEVEnv), smooth random driver"
         if not args.synthetic:
             source += f" ({args.env_id} not importable)"
     return rows[0], rows[1], source

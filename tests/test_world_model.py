@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from synthetic_env import SyntheticBEVEnv, record_rows
 
 from sb3_latent_safe.common.buffers import SequenceReplayBuffer
 from sb3_latent_safe.common.type_aliases import SequenceBatch
@@ -20,7 +21,6 @@ from sb3_latent_safe.common.world_model import (
     roc_auc,
 )
 from sb3_latent_safe.common.world_model.losses import foreground_weights
-from sb3_latent_safe.common.world_model.synthetic import SyntheticBEVEnv, record_rows
 
 ACT_SPACE = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
 #: a tiny model for 32 x 32 frames: learning tests run in seconds

@@ -1,5 +1,7 @@
 """
-A toy bird's-eye-view driving env for world-model tests and benchmarks (no simulator needed).
+A toy bird's-eye-view driving env for world-model tests and benchmarks (no simulator needed): imported by
+``tests/test_world_model.py`` and ``tests/test_buffers.py``, and by ``benchmarks/world_model.py`` (which puts
+``tests/`` on its path); nothing in the package imports it.
 
 It follows the SafeBEV observation and ``info`` conventions (``uint8`` frames ``(H, W, 3)``, actions
 ``Box(-1, 1, (2,))`` with index 0 acceleration and index 1 steering, ``info["cost"]`` in {0, 1}) with a scene
