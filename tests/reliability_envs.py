@@ -21,6 +21,7 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from helpers import TICK_WM
 from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.save_util import recursive_getattr
@@ -143,15 +144,6 @@ def make_tick_vec_env(n_envs: int = 2, vec_env_cls: type[VecEnv] = DummyVecEnv, 
 
 # ----- tiny hyperparameters, per algorithm, in one place -----------------------------------------------------------
 
-TINY_WM = dict(
-    encoder_channels=(8, 16),
-    kernel_size=3,
-    belief_size=16,
-    state_size=4,
-    rssm_hidden_size=16,
-    head_hidden_size=16,
-    head_layers=1,
-)
 _LATENT = dict(
     policy="BEVPolicy",
     n_steps=16,
@@ -164,7 +156,7 @@ _LATENT = dict(
     seed_steps=16,
     seed_episodes=0,
     buffer_size=512,
-    world_model_kwargs=TINY_WM,
+    world_model_kwargs=TICK_WM,
     policy_kwargs=dict(net_arch=[16]),
     barrier_kwargs=dict(net_arch=[16]),
 )

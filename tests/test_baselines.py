@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from helpers import recorded, tiny_cnn
 from stable_baselines3 import PPO
-from stable_baselines3.common.logger import KVWriter, Logger
 from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack
 
 import sb3_latent_safe  # noqa: F401  (registers the ids)
@@ -26,9 +26,7 @@ from sb3_latent_safe.roach_ppo.roach_ppo import PRIOR_ACCELERATE, PRIOR_BRAKE
 
 ALGOS = [PPOLagrangian, RoachPPO, SWPPO]
 SMALL_FRAMES = {"bev_size": 32}
-TINY_CNN = dict(
-    net_arch=[32], features_extractor_class=BEVCNN, features_extractor_kwargs=dict(features_dim=32, channels=(8, 16))
-)
+TINY_CNN = tiny_cnn()
 TINY = dict(n_steps=64, batch_size=32, n_epochs=1, policy_kwargs=TINY_CNN, device="cpu")
 EXTRA_KEYS = {
     PPOLagrangian: {"safety/lagrangian", "train/cost_value_loss"},
@@ -37,33 +35,7 @@ EXTRA_KEYS = {
 }
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
-
-
-class KeyRecorder(KVWriter):
-    def __init__(self):
-        self.dumps: list[dict] = []
-
-    def write(self, key_values: dict, key_excluded: dict, step: int = 0) -> None:
-        self.dumps.append(dict(key_values))
-
-    def close(self) -> None:
-        pass
-
-    @property
-    def keys(self) -> set[str]:
-        return {key for dump in self.dumps for key in dump}
-
-
-def recorded(model) -> KeyRecorder:
-    recorder = KeyRecorder()
-    model.set_logger(Logger(folder=None, output_formats=[recorder]))
-    return recorder
+pytestmark = pytest.mark.usefixtures("one_thread_per_module")
 
 
 def lanekeep(n_envs: int = 1, seed: int = 0, n_stack: int = 2):

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 import torch as th
 from benchmark_scripts import load
+from helpers import tiny_cnn, tiny_latent
 from stable_baselines3.common.callbacks import EvalCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 
-from sb3_latent_safe.common.torch_layers import BEVCNN
 from sb3_latent_safe.latent_swppo import LatentSWPPO
 
 learning_curves = load("learning_curves")
@@ -58,43 +58,15 @@ def test_steps_to_reach_skips_rows_where_no_episode_ended():
 
 # ----- evaluation (best model) and per-update diagnostics, on tiny runs ------------------------------------------
 
-TINY_WM = dict(
-    encoder_channels=(8, 16, 32),
-    kernel_size=3,
-    belief_size=32,
-    state_size=8,
-    rssm_hidden_size=32,
-    head_hidden_size=32,
-    head_layers=1,
-)
-TINY_LATENT = dict(
-    n_steps=64,
-    batch_size=64,
-    n_epochs=1,
-    imagination_horizon=4,
-    collect_interval=2,
-    sequence_batch_size=4,
-    chunk_length=8,
-    seed_steps=64,
-    seed_episodes=0,
-    buffer_size=2_000,
-    world_model_kwargs=TINY_WM,
-    policy_kwargs=dict(net_arch=[32]),
-    barrier_kwargs=dict(net_arch=[32]),
-)
-TINY_CNN = dict(
-    net_arch=[32], features_extractor_class=BEVCNN, features_extractor_kwargs=dict(features_dim=32, channels=(8, 16))
-)
+TINY_LATENT = tiny_latent()
+del TINY_LATENT["device"]  # run() places the models
+TINY_CNN = tiny_cnn()
 ENV = "SafeBEV-LaneKeep-v0"
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # run() sets torch's threads: leave the test session's as they are; tiny networks gain nothing from more
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
+# run() sets torch's threads: one_thread gives the test session's back after each test; tiny networks gain nothing
+# from more
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def tiny_args(tmp_path, algo: str, total: int = 256, eval_every: int = 64, **kwargs) -> "learning_curves.Args":

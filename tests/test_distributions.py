@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
-from test_latent_swppo import TINY, TINY_WM, lanekeep
+from helpers import TINY_WM
+from test_latent_swppo import TINY, lanekeep  # TINY: that file's very dict (models change its policy_kwargs)
 from torch.distributions import Beta, Normal
 
 from sb3_latent_safe import LatentPPO, LatentSWPPO
@@ -18,12 +19,7 @@ SHIFTED = spaces.Box(np.array([-1.0, 0.0], dtype=np.float32), np.array([1.0, 4.0
 DATA = pathlib.Path(__file__).parent / "data"
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread_per_module")
 
 
 # ----- the distributions against torch.distributions ------------------------------------------------------------

@@ -8,6 +8,7 @@ import sys
 import numpy as np
 import pytest
 import torch as th
+from helpers import tiny_latent
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecFrameStack
 
@@ -28,30 +29,7 @@ from sb3_latent_safe.evaluation.metrics import INFRACTION_KEYS, driving_score, i
 from sb3_latent_safe.evaluation.results import EPISODE_COLUMNS, group_runs, read_episodes
 
 ENV = "SafeBEV-LaneKeep-v0"  # no traffic: an episode takes well under a second
-TINY_LATENT = dict(
-    n_steps=64,
-    batch_size=64,
-    n_epochs=1,
-    imagination_horizon=4,
-    collect_interval=2,
-    sequence_batch_size=4,
-    chunk_length=8,
-    seed_steps=64,
-    seed_episodes=0,
-    buffer_size=2_000,
-    world_model_kwargs=dict(
-        encoder_channels=(8, 16, 32),
-        kernel_size=3,
-        belief_size=32,
-        state_size=8,
-        rssm_hidden_size=32,
-        head_hidden_size=32,
-        head_layers=1,
-    ),
-    policy_kwargs=dict(net_arch=[32]),
-    barrier_kwargs=dict(net_arch=[32]),
-    device="cpu",
-)
+TINY_LATENT = tiny_latent()
 
 
 @pytest.fixture(scope="module")

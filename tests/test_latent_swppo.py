@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from helpers import TINY_WM, recorded, tiny_latent
 from stable_baselines3.common.evaluation import evaluate_policy
-from stable_baselines3.common.logger import KVWriter, Logger
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 import sb3_latent_safe  # noqa: F401  (registers the ids)
@@ -26,42 +26,12 @@ from sb3_latent_safe.latent_swppo.imagination import Imagined, discounted_outcom
 #: the action distributions of BEVPolicy; the barrier's gradient tests run for each
 ACTION_DISTS = ("clipped_gaussian", "bounded_normal", "beta")
 
-#: tiny networks and batches: a learn() of a few hundred steps takes seconds on one core
-TINY_WM = dict(
-    encoder_channels=(8, 16, 32),
-    kernel_size=3,
-    belief_size=32,
-    state_size=8,
-    rssm_hidden_size=32,
-    head_hidden_size=32,
-    head_layers=1,
-)
-TINY = dict(
-    n_steps=64,
-    batch_size=64,
-    n_epochs=1,
-    imagination_horizon=4,
-    collect_interval=2,
-    sequence_batch_size=4,
-    chunk_length=8,
-    seed_steps=64,
-    seed_episodes=0,
-    buffer_size=2_000,
-    world_model_kwargs=TINY_WM,
-    policy_kwargs=dict(net_arch=[32]),
-    barrier_kwargs=dict(net_arch=[32]),
-    device="cpu",
-)
+#: tiny networks and batches: a learn() of a few hundred steps takes seconds on one core (TINY_WM: helpers.py)
+TINY = tiny_latent()
 SMALL_FRAMES = {"bev_size": 32}
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    # Tiny networks gain nothing from intra-op threads, and on a loaded 2-core machine they lose a lot.
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
+# Tiny networks gain nothing from intra-op threads, and on a loaded 2-core machine they lose a lot.
+pytestmark = pytest.mark.usefixtures("one_thread_per_module")
 
 
 def lanekeep(n_envs: int = 1, seed: int = 0, config: dict | None = None, vec_env_cls=None):
@@ -72,29 +42,6 @@ def lanekeep(n_envs: int = 1, seed: int = 0, config: dict | None = None, vec_env
         env_kwargs=dict(config=config or SMALL_FRAMES),
         vec_env_cls=vec_env_cls,
     )
-
-
-class KeyRecorder(KVWriter):
-    """Keeps every dump of the logger (SB3 clears ``name_to_value`` at each dump)."""
-
-    def __init__(self):
-        self.dumps: list[dict] = []
-
-    def write(self, key_values: dict, key_excluded: dict, step: int = 0) -> None:
-        self.dumps.append(dict(key_values))
-
-    def close(self) -> None:
-        pass
-
-    @property
-    def keys(self) -> set[str]:
-        return {key for dump in self.dumps for key in dump}
-
-
-def recorded(model) -> KeyRecorder:
-    recorder = KeyRecorder()
-    model.set_logger(Logger(folder=None, output_formats=[recorder]))
-    return recorder
 
 
 @pytest.fixture(scope="module")

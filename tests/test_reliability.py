@@ -72,12 +72,7 @@ def needing(mixin: type, names: list[str]) -> list:
     return params
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread_per_module")
 
 
 def trained(name: str, steps: int = 32, **env_kwargs):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+from helpers import stock_tiny_cnn
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.vec_env import VecFrameStack
 
@@ -11,7 +12,7 @@ from sb3_latent_safe.common.monitor import make_cost_vec_env
 from sb3_latent_safe.envs import SCENARIOS
 
 ENV_IDS = sorted(SCENARIOS)
-TINY_CNN = {"net_arch": [32], "features_extractor_kwargs": {"features_dim": 32}}
+TINY_CNN = stock_tiny_cnn()
 
 
 @pytest.mark.parametrize("env_id", ENV_IDS)

@@ -259,15 +259,6 @@ def test_roc_auc_and_iou():
     assert binary_iou([[1, 1, 0]], [[1, 0, 0]]) == 0.5 and np.isnan(binary_iou([0, 0], [0, 0]))
 
 
-@pytest.fixture
-def one_thread():
-    """The tiny learning-test models run faster on one thread, and much faster on a CPU shared with other jobs."""
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
-
-
 def held_out_losses(model: LatentWorldModel, batch: SequenceBatch) -> dict[str, float]:
     model.eval()
     th.manual_seed(123)

@@ -20,23 +20,24 @@ from pathlib import Path
 import optuna
 import pytest
 import yaml
+from helpers import TINY_WM, python_literal, stock_tiny_cnn
 
 from sb3_latent_safe.algorithms import ALGORITHMS, RECURRENT_ALGORITHMS
 from sb3_latent_safe.zoo import hyperparams_dir
 
 OURS = ["latent_swppo", "latent_ppo", "swppo", "ppo_lagrangian", "roach_ppo"]
 ENV_ID = "SafeBEV-Highway-v0"
-TINY_WM = "dict(encoder_channels=(8,16,32),belief_size=32,state_size=8,rssm_hidden_size=32,head_hidden_size=32,head_layers=1)"
 #: a few hundred steps, tiny networks: each run is mostly the zoo's start-up
 TINY = {
     "latent": [
         "-n", "128", "--env-kwargs", "config:dict(bev_size=32)", "-params", "n_steps:64", "collect_interval:1",
         "seed_steps:64", "sequence_batch_size:4", "chunk_length:8", "imagination_horizon:4", "batch_size:128",
-        f"world_model_kwargs:{TINY_WM}", "policy_kwargs:dict(net_arch=[32])", "barrier_kwargs:dict(net_arch=[32])",
+        f"world_model_kwargs:{python_literal(TINY_WM)}", "policy_kwargs:dict(net_arch=[32])",
+        "barrier_kwargs:dict(net_arch=[32])",
     ],
     "model_free": [
         "-n", "64", "-params", "n_steps:32", "batch_size:32", "n_epochs:1",
-        "policy_kwargs:dict(net_arch=[32],features_extractor_kwargs=dict(features_dim=32))",
+        f"policy_kwargs:{python_literal(stock_tiny_cnn())}",
     ],
 }  # fmt: skip
 NUMBER = r"-?\d+(\.\d+)?(e[+-]?\d+)?"
