@@ -13,7 +13,7 @@ their checkpoints up to ``n`` agree, and the first differing checkpoint names th
 
 numpy picks its SIMD kernels by CPU, and the last bits of float64 results can depend on the pick: the references
 recorded on the machine of 2026-12-16 differed on the next day's (AMD EPYC with AVX2 and no AVX-512), same code,
-same numpy, on LaneKeep's first 20 scripted steps. So traces are recorded and compared in a process with numpy's
+on 17 of 36 traces (LaneKeep's from its first 20 scripted steps). So traces are recorded and compared in a process with numpy's
 AVX-512 kernels switched off (``PORTABLE_NUMPY_ENV``, read by numpy at import): ``traces_in_subprocess``.
 """
 
