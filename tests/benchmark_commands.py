@@ -134,16 +134,17 @@ def collect(files: dict[str, bytes]) -> dict[str, dict[str, Any]]:
     return commands
 
 
-def jsonable(value: Any) -> Any:
-    """``value`` with tuples as lists and paths inside the checkout relative to ``<repo>`` (a JSON value that does
-    not depend on where the checkout lies)."""
+def jsonable(value: Any, argv: list[str] = ()) -> Any:
+    """``value`` with tuples as lists and paths inside the checkout (the scripts' defaults) relative to ``<repo>``: a
+    JSON value that does not depend on where the checkout lies. A path written in the command line (``argv``) stays."""
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         value = dataclasses.asdict(value)
     if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
+        return {str(k): jsonable(v, argv) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [jsonable(v) for v in value]
-    if isinstance(value, str) and (value == ROOT or value.startswith(ROOT + os.sep)):
+        return [jsonable(v, argv) for v in value]
+    inside = isinstance(value, str) and (value == ROOT or value.startswith(ROOT + os.sep))
+    if inside and not any(value in arg for arg in argv):
         return "<repo>" + value[len(ROOT) :].replace(os.sep, "/")
     if value is None or isinstance(value, (bool, int, float, str)):
         return value
