@@ -15,17 +15,37 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import os
 import platform
 import re
 import subprocess
 import sys
+from dataclasses import dataclass
+
+import tyro
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 RESULTS = os.path.join(HERE, "results")
 ROW = re.compile(r"^\| (\S+) \| (\d+) \| (\d+) \|")
+
+
+@dataclass
+class Args:
+    reference: str
+    """root of the reference checkout (its sb3_latent_safe is used)"""
+    steps: int = 1000
+    """env steps measured per scenario and run"""
+    rounds: int = 1
+    """interleaved rounds per scenario (the table gives their median)"""
+    scenarios: str = ""
+    """comma-separated scenario ids ('': all)"""
+    out: str = os.path.join(RESULTS, "env_speedup.md")
+    """markdown output"""
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    return tyro.cli(Args, args=argv, description=__doc__)
 
 
 def run(package_root: str, env_id: str, steps: int) -> tuple[float, float]:
@@ -47,14 +67,8 @@ def median(values: list[float]) -> float:
     return ordered[mid] if len(ordered) % 2 else 0.5 * (ordered[mid - 1] + ordered[mid])
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--reference", required=True, help="root of the reference checkout (its sb3_latent_safe is used)")
-    parser.add_argument("--steps", type=int, default=1000)
-    parser.add_argument("--rounds", type=int, default=1)
-    parser.add_argument("--scenarios", default="")
-    parser.add_argument("--out", default=os.path.join(RESULTS, "env_speedup.md"))
-    args = parser.parse_args()
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
     sys.path.insert(0, ROOT)
     from sb3_latent_safe.envs import SCENARIOS
 

@@ -7,19 +7,40 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import cProfile
 import io
 import pstats
 import time
+from dataclasses import dataclass
 
 import gymnasium as gym
+import tyro
 
 import sb3_latent_safe  # noqa: F401
 from sb3_latent_safe.envs import SCENARIOS
 from sb3_latent_safe.envs.scripted import ScriptedDriver, ZeroDriver
 
 DRIVERS = {"zero": ZeroDriver, "scripted": ScriptedDriver}
+
+
+@dataclass
+class Args:
+    steps: int = 300
+    """env steps profiled per scenario and driver"""
+    seed: int = 0
+    """reset seed (episode k: seed + 1000 k)"""
+    top: int = 12
+    """functions listed per profile"""
+    scenarios: str = ",".join(sorted(SCENARIOS))
+    """comma-separated scenario ids"""
+    drivers: str = "zero,scripted"
+    """comma-separated drivers (zero, scripted)"""
+    sort: str = "tottime"
+    """pstats sort key"""
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    return tyro.cli(Args, args=argv, description=__doc__)
 
 
 def profile(env_id: str, driver: str, steps: int, seed: int) -> tuple[float, pstats.Stats]:
@@ -42,15 +63,8 @@ def profile(env_id: str, driver: str, steps: int, seed: int) -> tuple[float, pst
     return elapsed, pstats.Stats(profiler)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=300)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--top", type=int, default=12)
-    parser.add_argument("--scenarios", default=",".join(sorted(SCENARIOS)))
-    parser.add_argument("--drivers", default="zero,scripted")
-    parser.add_argument("--sort", default="tottime")
-    args = parser.parse_args()
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
     for env_id in args.scenarios.split(","):
         for driver in args.drivers.split(","):
             elapsed, stats = profile(env_id, driver, args.steps, args.seed)

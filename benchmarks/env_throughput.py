@@ -19,15 +19,15 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import os
 import platform
 import sys
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
+import tyro
 
 import sb3_latent_safe  # noqa: F401
 from sb3_latent_safe.envs import SCENARIOS
@@ -49,15 +49,8 @@ class Args:
     """markdown output ('' to skip)"""
 
 
-def parse_args() -> Args:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in fields(Args):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", bool):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
-        else:
-            parser.add_argument(flag, type=type(f.default), default=f.default)
-    return Args(**vars(parser.parse_args()))
+def parse_args(argv: list[str] | None = None) -> Args:
+    return tyro.cli(Args, args=argv, description=__doc__)
 
 
 def measure(env_id: str, args: Args) -> dict[str, float]:

@@ -35,7 +35,6 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import importlib.util
 import os
@@ -45,13 +44,33 @@ import sys
 import time
 from collections import defaultdict
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch as th
+import tyro
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 _LEARNING_CURVES = os.path.join(os.path.dirname(os.path.abspath(__file__)), "learning_curves.py")
+
+
+@dataclass
+class Args:
+    iterations: int = 10
+    """timed SB3 iterations after the seed phase"""
+    seed: int = 0
+    """seed of both models and of their envs"""
+    seed_steps: int | None = None
+    """override latent_kwargs' seed_steps (smoke tests)"""
+    profiler_updates: int = 5
+    """world-model updates under torch.profiler"""
+    out: str = os.path.join(RESULTS, "latent_profile.md")
+    """markdown output ('' to skip)"""
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    return tyro.cli(Args, args=argv, description=__doc__)
 
 
 def load_learning_curves():
@@ -199,14 +218,8 @@ def load_average() -> str:
         return "n/a"
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--iterations", type=int, default=10, help="timed SB3 iterations after the seed phase")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--seed-steps", type=int, default=None, help="override latent_kwargs' seed_steps (smoke tests)")
-    parser.add_argument("--profiler-updates", type=int, default=5, help="world-model updates under torch.profiler")
-    parser.add_argument("--out", default=os.path.join(RESULTS, "latent_profile.md"), help="markdown output ('' to skip)")
-    args = parser.parse_args()
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
     th.set_num_threads(1)
     lc = load_learning_curves()
     overrides = {} if args.seed_steps is None else {"latent_swppo": {"seed_steps": args.seed_steps}}

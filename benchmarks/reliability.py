@@ -18,8 +18,6 @@ The tests in ``tests/test_reliability.py`` assert the same figures.
     python benchmarks/reliability.py --algorithms latent_swppo ppo --output /tmp/reliability.md
 """
 
-import argparse
-import dataclasses
 import gc
 import os
 import shlex
@@ -31,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch as th
+import tyro
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
 
@@ -63,17 +62,8 @@ class Args:
     """markdown file written with the table and the command"""
 
 
-def parse_args() -> Args:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    for f in dataclasses.fields(Args):
-        default = f.default
-        if isinstance(default, tuple):
-            parser.add_argument("--" + f.name.replace("_", "-"), nargs="+", default=default)
-        else:
-            parser.add_argument("--" + f.name.replace("_", "-"), type=type(default), default=default)
-    values = vars(parser.parse_args())
-    values["algorithms"] = tuple(values["algorithms"])
-    return Args(**values)
+def parse_args(argv: list[str] | None = None) -> Args:
+    return tyro.cli(Args, args=argv, description=__doc__.split("\n\n")[0])
 
 
 class _Sums(BaseCallback):

@@ -31,7 +31,6 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import glob
 import json
 import os
@@ -39,9 +38,11 @@ import shlex
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import NoReturn
 
 import numpy as np
 import torch as th
+import tyro
 
 import sb3_latent_safe  # noqa: F401
 from sb3_latent_safe.algorithms import ALGORITHMS
@@ -182,30 +183,31 @@ def drop(train: float | None, test: float | None) -> float:
     return 100.0 * (train - test) / train
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    defaults = Args()
-    for name, value in vars(defaults).items():
-        flag = "--" + name.replace("_", "-")
-        if isinstance(value, bool):
-            parser.add_argument(flag, action="store_true")
-        elif isinstance(value, list):
-            parser.add_argument(flag, nargs="+", type=type(value[0]), default=value)
-        else:
-            parser.add_argument(flag, type=type(value), default=value)
-    args = Args(**vars(parser.parse_args(argv)))
+def usage_error(message: str) -> NoReturn:
+    """Stop like a refused command line: the message on stderr, exit status 2."""
+    print(f"{os.path.basename(__file__)}: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    args = tyro.cli(Args, args=argv, description=__doc__)
     unknown = set(args.algos) - set(ALGORITHMS)
     if unknown:
-        parser.error(f"--algos: unknown {sorted(unknown)}; choose among {list(ALGORITHMS)}")
+        usage_error(f"--algos: unknown {sorted(unknown)}; choose among {list(ALGORITHMS)}")
     unknown = set(args.reference_drivers) - {*REFERENCE_DRIVERS, "none"}
     if unknown:
-        parser.error(f"--reference-drivers: unknown {sorted(unknown)}; choose among {[*REFERENCE_DRIVERS, 'none']}")
+        usage_error(f"--reference-drivers: unknown {sorted(unknown)}; choose among {[*REFERENCE_DRIVERS, 'none']}")
+    return args
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
     if args.evaluate:
         th.set_num_threads(args.threads)
         evaluate_trained(args)
     paths = sorted({path for pattern in args.csv for path in glob.glob(pattern)})
     if not paths:
-        parser.error(f"--csv: no file matches {args.csv}")
+        usage_error(f"--csv: no file matches {args.csv}")
     episodes = read_episodes(paths)
     train_eps = [row for row in episodes if row.scenario in TRAIN_MIX]
     test_eps = [row for row in episodes if row.scenario in TEST_MIX]

@@ -21,7 +21,6 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import os
 import platform
 import re
@@ -32,6 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch as th
+import tyro
 from stable_baselines3.common.callbacks import BaseCallback
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -193,21 +193,21 @@ def earlier_fresh_timing(path: str) -> list[str]:
     return [note, "", *section]
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    defaults = Args()
-    for name, value in vars(defaults).items():
-        flag = "--" + name.replace("_", "-")
-        if isinstance(value, bool):
-            parser.add_argument(flag, action="store_true")
-        elif isinstance(value, list):
-            parser.add_argument(flag, nargs="+", default=value)
-        else:
-            parser.add_argument(flag, type=type(value), default=value)
-    args = Args(**vars(parser.parse_args(argv)))
+def parse_args(argv: list[str] | None = None) -> Args:
+    argv, given = [], list(sys.argv[1:] if argv is None else argv)
+    while given:  # "--curve-args '--algo-kwargs ...'": a value that starts like a flag, given as --curve-args=...
+        arg = given.pop(0)
+        argv.append(f"{arg}={given.pop(0)}" if arg == "--curve-args" and given else arg)
+    args = tyro.cli(Args, args=argv, description=__doc__)
     unknown = set(args.algos) - set(ALGORITHMS)
     if unknown:
-        parser.error(f"--algos: unknown {sorted(unknown)}; choose among {list(ALGORITHMS)}")
+        print(f"throughput.py: error: --algos: unknown {sorted(unknown)}; choose among {list(ALGORITHMS)}", file=sys.stderr)
+        raise SystemExit(2)
+    return args
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
     command = "python benchmarks/throughput.py " + shlex.join(sys.argv[1:] if argv is None else argv)
     lines = [
         "# Throughput",

@@ -16,8 +16,6 @@ and a random one, so that crashes and other costs occur), else from the syntheti
     python benchmarks/world_model.py --updates 50 --train-steps 800 --test-steps 400 --output /tmp/wm.txt  # smoke run
 """
 
-import argparse
-import dataclasses
 import json
 import multiprocessing as mp
 import os
@@ -31,6 +29,7 @@ from typing import Any
 
 import numpy as np
 import torch as th
+import tyro
 from gymnasium import spaces
 from stable_baselines3.common.utils import get_device
 
@@ -92,37 +91,8 @@ class Args:
     """presets timed"""
 
 
-def parse_args() -> Args:
-    parser = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    docs = _field_docs()
-    for f in dataclasses.fields(Args):
-        flag = "--" + f.name.replace("_", "-")
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        if f.type is bool:
-            parser.add_argument(flag, action="store_true", help=docs[f.name])
-        elif isinstance(default, tuple):
-            kind = type(default[0]) if default else str
-            parser.add_argument(flag, type=kind, nargs="+", default=default, help=f"{docs[f.name]} (default: {default})")
-        else:
-            parser.add_argument(flag, type=type(default), default=default, help=f"{docs[f.name]} (default: {default})")
-    values = vars(parser.parse_args())
-    return Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
-
-
-def _field_docs() -> dict[str, str]:
-    """The docstring under each field of :class:`Args` (CleanRL style), read from this file's source."""
-    import ast
-    import inspect
-
-    tree = ast.parse(inspect.getsource(Args))
-    body = tree.body[0].body
-    docs = {}
-    for node, following in zip(body, body[1:], strict=False):
-        if isinstance(node, ast.AnnAssign) and isinstance(following, ast.Expr) and isinstance(following.value, ast.Constant):
-            docs[node.target.id] = str(following.value.value)
-    return docs
+def parse_args(argv: list[str] | None = None) -> Args:
+    return tyro.cli(Args, args=argv, description=__doc__.split("\n\n")[0])
 
 
 # ----- data ---------------------------------------------------------------------------------------------------------

@@ -12,7 +12,6 @@ command line is stored and still parses to the stored arguments; run this again 
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import io
 import json
@@ -27,39 +26,10 @@ import benchmark_scripts  # noqa: E402  (tests/benchmark_scripts.py)
 _MODULES: dict[str, Any] = {}
 
 
-class _Parsed(Exception):
-    def __init__(self, namespace: argparse.Namespace):
-        self.namespace = namespace
-
-
 def _module(script: str):
     if script not in _MODULES:
         _MODULES[script] = benchmark_scripts.load(script)
     return _MODULES[script]
-
-
-def _parse_argparse(script: str, argv: list[str]) -> Any:
-    """The ``Args`` of ``argv`` with the scripts' argparse parsers (before tyro): ``parse_args`` where the script has
-    one, else the namespace of the parser that ``main`` builds (intercepted: ``main`` stops there)."""
-    module = _module(script)
-    saved_argv, saved_parse = sys.argv, argparse.ArgumentParser.parse_args
-    sys.argv = [f"benchmarks/{script}.py", *argv]
-    try:
-        if hasattr(module, "parse_args"):
-            return module.parse_args()
-
-        def intercept(self, args=None, namespace=None):
-            raise _Parsed(saved_parse(self, args, namespace))
-
-        argparse.ArgumentParser.parse_args = intercept
-        try:
-            module.main()
-        except _Parsed as parsed:
-            values = vars(parsed.namespace)
-            return module.Args(**values) if hasattr(module, "Args") else values
-        raise AssertionError(f"{script}.main() did not parse its arguments")
-    finally:
-        sys.argv, argparse.ArgumentParser.parse_args = saved_argv, saved_parse
 
 
 def parse(script: str, argv: list[str]) -> dict[str, Any]:
@@ -67,10 +37,10 @@ def parse(script: str, argv: list[str]) -> dict[str, Any]:
     stderr = io.StringIO()
     try:
         with contextlib.redirect_stderr(stderr):
-            args = _parse_argparse(script, argv)
+            args = _module(script).parse_args(argv)
     except SystemExit:
         return {"error": stderr.getvalue().strip().splitlines()[-1]}
-    return {"args": benchmark_commands.jsonable(args)}
+    return {"args": benchmark_commands.jsonable(args, argv)}
 
 
 def main() -> None:
