@@ -61,7 +61,6 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import csv
 import glob
 import json
@@ -72,11 +71,12 @@ import sys
 import time
 import warnings
 from dataclasses import dataclass, field, fields
-from typing import Any
+from typing import Annotated, Any, NoReturn
 
 import gymnasium as gym
 import numpy as np
 import torch as th
+import tyro
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback
@@ -105,6 +105,30 @@ EVAL_COLUMNS = (
 DIAGNOSTICS_COLUMNS = ("env_steps", "n_updates")
 #: the fraction of a curve (by env steps) whose mean is the "final" value
 FINAL_FRACTION = 0.1
+
+
+def _json_object(values: list[str]) -> dict[str, Any]:
+    try:
+        value = json.loads(values[0])
+    except json.JSONDecodeError as error:
+        raise ValueError(f"not valid JSON ({error}): {values[0]}") from None
+    if not isinstance(value, dict):
+        raise ValueError(f"not a JSON object: {values[0]}")
+    return value
+
+
+#: a dict flag, given as a JSON object (``--algo-kwargs '{"sac": {"train_freq": 4}}'``); parse_args merges it into the
+#: field's default
+JsonDict = Annotated[
+    dict[str, Any],
+    tyro.constructors.PrimitiveConstructorSpec(
+        nargs=1,
+        metavar="JSON",
+        instance_from_str=_json_object,
+        is_instance=lambda value: isinstance(value, dict),
+        str_from_instance=lambda value: [json.dumps(value)],
+    ),
+]
 
 
 @dataclass
@@ -137,7 +161,7 @@ class Args:
     """episodes per evaluation"""
     eval_seed: int = 1_000_000_000
     """episode k of every evaluation resets with seed eval_seed + k (held out: far from every training reset seed)"""
-    latent_kwargs: dict[str, Any] = field(
+    latent_kwargs: JsonDict = field(
         default_factory=lambda: dict(
             n_steps=100,
             collect_interval=20,
@@ -166,10 +190,11 @@ class Args:
             barrier_kwargs=dict(net_arch=[64, 64]),
         )
     )
-    """keyword arguments of LatentSWPPO and LatentPPO (a CPU-sized configuration)"""
-    on_policy_kwargs: dict[str, Any] = field(default_factory=lambda: dict(n_steps=256, batch_size=64, n_epochs=4))
-    """keyword arguments of stock PPO and every model-free PPO subclass (SWPPO, PPOLagrangian, RoachPPO)"""
-    sac_kwargs: dict[str, Any] = field(
+    """keyword arguments of LatentSWPPO and LatentPPO (a CPU-sized configuration; JSON, merged into it)"""
+    on_policy_kwargs: JsonDict = field(default_factory=lambda: dict(n_steps=256, batch_size=64, n_epochs=4))
+    """keyword arguments of stock PPO and every model-free PPO subclass (SWPPO, PPOLagrangian, RoachPPO; JSON, merged into
+    them)"""
+    sac_kwargs: JsonDict = field(
         default_factory=lambda: dict(
             buffer_size=50_000,
             optimize_memory_usage=True,
@@ -177,8 +202,8 @@ class Args:
             learning_starts=1000,
         )
     )
-    """keyword arguments of stock SAC (50k stacked frames stored once: 2.5 GB)"""
-    algo_kwargs: dict[str, Any] = field(default_factory=dict)
+    """keyword arguments of stock SAC (50k stacked frames stored once: 2.5 GB; JSON, merged into them)"""
+    algo_kwargs: JsonDict = field(default_factory=dict)
     """per-algorithm overrides, JSON ``{"algo": {...}}``, merged over the group's keyword arguments"""
     out: str = os.path.join(RESULTS, "learning_curves")
     """output folder: runs/<algo>_<env>_seed<seed>.csv, learning_curves_<env>.png, summary_<env>.md"""
@@ -188,41 +213,35 @@ class Args:
     """only rewrite the PNG and the summary from the CSV"""
 
 
+def usage_error(message: str) -> NoReturn:
+    """Stop like a refused command line: the message on stderr, exit status 2."""
+    print(f"{os.path.basename(__file__)}: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
 def parse_args(argv: list[str] | None = None) -> Args:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     defaults = Args()
-    for f in fields(Args):
-        flag = "--" + f.name.replace("_", "-")
-        default = getattr(defaults, f.name)
-        if isinstance(default, bool):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default)
-        elif isinstance(default, list):
-            parser.add_argument(flag, nargs="+", type=type(default[0]), default=default)
-        elif isinstance(default, dict):
-            parser.add_argument(flag, type=json.loads, default=default, help="JSON, merged into the default")
-        else:
-            parser.add_argument(flag, type=type(default), default=default)
-    values = vars(parser.parse_args(argv))
-    for f in fields(Args):
-        if isinstance(getattr(defaults, f.name), dict) and values[f.name] is not getattr(defaults, f.name):
+    values = vars(tyro.cli(Args, args=argv, description=__doc__))
+    for f in fields(Args):  # a JSON flag's keys replace the default's, the other keys stay
+        if isinstance(getattr(defaults, f.name), dict):
             values[f.name] = {**getattr(defaults, f.name), **values[f.name]}
     unknown = set(values["algos"]) - set(ALGORITHMS)
     if unknown:
-        parser.error(f"--algos: unknown {sorted(unknown)}; choose among {list(ALGORITHMS)}")
+        usage_error(f"--algos: unknown {sorted(unknown)}; choose among {list(ALGORITHMS)}")
     unknown = set(values["algo_kwargs"]) - set(ALGORITHMS)
     if unknown:
-        parser.error(f"--algo-kwargs: unknown algorithms {sorted(unknown)}; choose among {list(ALGORITHMS)}")
+        usage_error(f"--algo-kwargs: unknown algorithms {sorted(unknown)}; choose among {list(ALGORITHMS)}")
     if values["total_env_steps"] <= 0 or values["log_every"] <= 0 or values["checkpoint_every"] < 0:
-        parser.error("--total-env-steps and --log-every must be positive, --checkpoint-every >= 0")
+        usage_error("--total-env-steps and --log-every must be positive, --checkpoint-every >= 0")
     if values["eval_every"] < 0 or values["eval_episodes"] <= 0:
-        parser.error("--eval-every must be >= 0 and --eval-episodes positive")
+        usage_error("--eval-every must be >= 0 and --eval-episodes positive")
     if values["eval_every"]:
         # training resets use seed + rank (first reset) and seed + env_steps + rank (resumed sessions)
         first, last = values["eval_seed"], values["eval_seed"] + values["eval_episodes"] - 1
         reach = values["total_env_steps"] + values["n_envs"]
         clash = [s for s in values["seeds"] if first <= s + reach and s <= last]
         if clash:
-            parser.error(
+            usage_error(
                 f"--eval-seed: evaluation seeds {first}-{last} overlap the reset seeds of training seeds {clash} "
                 f"(seed to seed + {reach}); evaluation must be on held-out episodes"
             )

@@ -77,6 +77,11 @@ def test_json_dict_flag_merged_into_the_default():
 @pytest.mark.parametrize(
     "script, argv, words",
     [
+        ("learning_curves", ["--total-env-steps", "many"], ["--total-env-steps", "INT", "many"]),
+        ("learning_curves", ["--latent-kwargs", "{n_steps: 50}"], ["--latent-kwargs", "not valid JSON"]),
+        ("learning_curves", ["--algo-kwargs", "[1, 2]"], ["--algo-kwargs", "not a JSON object"]),
+        ("learning_curves", ["--algos", "ppo", "nope"], ["--algos", "unknown", "nope"]),
+        ("ablation", ["--seeds", "0", "x"], ["--seeds", "INT"]),
         ("tables", ["--episodes", "many"], ["--episodes", "INT", "many"]),
         ("tables", ["--eval-seeds", "0", "x"], ["--eval-seeds"]),
         ("tables", ["--no-such-flag"], ["--no-such-flag"]),
