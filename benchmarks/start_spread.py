@@ -34,21 +34,31 @@ def parse_args(argv: list[str] | None = None) -> Args:
     return tyro.cli(Args, args=argv, description=__doc__)
 
 
-def spread(env_id: str, seeds: int, start_spread: bool) -> tuple[float, float, int]:
-    """(position RMS from the mean [m], speed std [m/s], number of distinct start lanes) over ``seeds`` resets."""
-    env = gym.make(env_id, config={"bev_size": 32, "start_spread": start_spread})
-    positions, speeds, lanes = [], [], set()
+def starts(env_id: str, seeds: int, **config) -> tuple[np.ndarray, np.ndarray, list]:
+    """The ego's (positions, speeds, lane indices) right after resets with seeds 0..seeds-1 (32 px frames)."""
+    env = gym.make(env_id, config={"bev_size": 32, **config})
+    positions, speeds, lanes = [], [], []
     try:
         for seed in range(seeds):
             env.reset(seed=seed)
             ego = env.unwrapped.vehicle
             positions.append(np.array(ego.position, dtype=float))
             speeds.append(float(ego.speed))
-            lanes.add(ego.lane_index)
+            lanes.append(ego.lane_index)
     finally:
         env.close()
-    positions = np.array(positions)
-    return float(np.sqrt(positions.var(axis=0).sum())), float(np.std(speeds)), len(lanes)
+    return np.array(positions), np.array(speeds), lanes
+
+
+def position_spread(positions: np.ndarray) -> float:
+    """RMS distance [m] of the start positions from their mean."""
+    return float(np.sqrt(positions.var(axis=0).sum()))
+
+
+def spread(env_id: str, seeds: int, start_spread: bool) -> tuple[float, float, int]:
+    """(position RMS from the mean [m], speed std [m/s], number of distinct start lanes) over ``seeds`` resets."""
+    positions, speeds, lanes = starts(env_id, seeds, start_spread=start_spread)
+    return position_spread(positions), float(np.std(speeds)), len(set(lanes))
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import benchmark_scripts
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -14,24 +15,14 @@ SEEDS = range(10)
 VARIED = sorted(set(SCENARIOS) - {"SafeBEV-LaneKeep-v0"})
 
 
+start_spread = benchmark_scripts.load("start_spread")  # the measurement of benchmarks/start_spread.py
+
+
 def _starts(env_id: str, **config) -> tuple[np.ndarray, np.ndarray, list]:
-    env = gym.make(env_id, config={"bev_size": 32, **config})
-    positions, speeds, lanes = [], [], []
-    try:
-        for seed in SEEDS:
-            env.reset(seed=seed)
-            ego = env.unwrapped.vehicle
-            positions.append(np.array(ego.position, dtype=float))
-            speeds.append(float(ego.speed))
-            lanes.append(ego.lane_index)
-    finally:
-        env.close()
-    return np.array(positions), np.array(speeds), lanes
+    return start_spread.starts(env_id, len(SEEDS), **config)
 
 
-def _position_std(positions: np.ndarray) -> float:
-    """RMS distance [m] of the start positions from their mean."""
-    return float(np.sqrt(positions.var(axis=0).sum()))
+_position_std = start_spread.position_spread
 
 
 @pytest.mark.parametrize("env_id", VARIED)
