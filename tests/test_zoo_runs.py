@@ -145,8 +145,10 @@ def test_stock_algorithms_on_our_env_use_our_yaml(algo, tmp_path):
     extra = ["-n", "48", "-params", "learning_starts:16", "buffer_size:200", "batch_size:16", "gradient_steps:1",
              "policy_kwargs:dict(net_arch=[32],features_extractor_kwargs=dict(features_dim=32))"]  # fmt: skip
     if algo == "sac":
+        # SAC dumps its log every 4 episodes by default; 48 steps can hold fewer than 4 (the seeded starts made
+        # Highway episodes longer), so ask for a dump after each episode
         output = zoo("train", "--algo", "sac", "--env", ENV_ID, "--seed", "0", "--num-threads", "1", "--eval-freq", "-1",
-                     "-f", "logs", *extra, cwd=tmp_path)  # fmt: skip
+                     "--log-interval", "1", "-f", "logs", *extra, cwd=tmp_path)  # fmt: skip
     else:
         output = train(algo, tmp_path)
     assert f"Loading hyperparameters from: {hyperparams_dir() / f'{algo}.yml'}" in output
