@@ -33,9 +33,9 @@ import tyro
 from gymnasium import spaces
 from stable_baselines3.common.utils import get_device
 
-from sb3_latent_safe.common.buffers import SequenceReplayBuffer
-from sb3_latent_safe.common.type_aliases import SequenceBatch
-from sb3_latent_safe.common.world_model import LatentWorldModel, binary_iou, roc_auc
+from sb3_latent_safe.common.latent.sequence_replay_buffer import SequenceReplayBuffer
+from sb3_latent_safe.common.latent.type_aliases import SequenceBatch
+from sb3_latent_safe.common.latent.world_model import LatentWorldModel, binary_iou, roc_auc
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
 from synthetic_env import SyntheticBEVEnv, record_rows  # noqa: E402  (tests/synthetic_env.py)

@@ -12,9 +12,9 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import DummyVecEnv, VecTransposeImage
 from synthetic_env import SyntheticBEVEnv
 
-from sb3_latent_safe.common.buffers import SequenceReplayBuffer
+from sb3_latent_safe.common.latent.sequence_replay_buffer import SequenceReplayBuffer
+from sb3_latent_safe.common.latent.type_aliases import SequenceBatch
 from sb3_latent_safe.common.persistence import CorruptCheckpointError
-from sb3_latent_safe.common.type_aliases import SequenceBatch
 
 OBS_SPACE = spaces.Box(0, 255, (3, 8, 8), dtype=np.uint8)
 ACT_SPACE = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)

@@ -9,9 +9,9 @@ import torch as th
 from gymnasium import spaces
 from synthetic_env import SyntheticBEVEnv, record_rows
 
-from sb3_latent_safe.common.buffers import SequenceReplayBuffer
-from sb3_latent_safe.common.type_aliases import SequenceBatch
-from sb3_latent_safe.common.world_model import (
+from sb3_latent_safe.common.latent.sequence_replay_buffer import SequenceReplayBuffer
+from sb3_latent_safe.common.latent.type_aliases import SequenceBatch
+from sb3_latent_safe.common.latent.world_model import (
     LOSS_TERMS,
     LatentWorldModel,
     RSSMState,
@@ -20,7 +20,7 @@ from sb3_latent_safe.common.world_model import (
     reconstruction_loss,
     roc_auc,
 )
-from sb3_latent_safe.common.world_model.losses import foreground_weights
+from sb3_latent_safe.common.latent.world_model.losses import foreground_weights
 
 ACT_SPACE = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
 #: a tiny model for 32 x 32 frames: learning tests run in seconds

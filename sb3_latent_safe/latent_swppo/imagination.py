@@ -37,10 +37,10 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 import torch as th
 
-from sb3_latent_safe.common.buffers import SequenceReplayBuffer
 from sb3_latent_safe.common.distributions import per_dimension
-from sb3_latent_safe.common.type_aliases import SequenceBatch
-from sb3_latent_safe.common.world_model import RSSMState
+from sb3_latent_safe.common.latent.sequence_replay_buffer import SequenceReplayBuffer
+from sb3_latent_safe.common.latent.type_aliases import SequenceBatch
+from sb3_latent_safe.common.latent.world_model import RSSMState
 
 if TYPE_CHECKING:
     from sb3_latent_safe.latent_swppo.policies import BEVPolicy

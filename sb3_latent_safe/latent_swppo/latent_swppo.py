@@ -45,14 +45,14 @@ from stable_baselines3.common.vec_env import VecEnv
 from torch import nn
 
 from sb3_latent_safe.common.barrier import BarrierLoss, barrier_loss, unsafe_labels
-from sb3_latent_safe.common.buffers import SequenceReplayBuffer
 from sb3_latent_safe.common.cost_aware import CostAwareMixin
-from sb3_latent_safe.common.imagination_buffer import ImaginationBuffer, ImaginationBufferSamples
+from sb3_latent_safe.common.latent.imagination_buffer import ImaginationBuffer, ImaginationBufferSamples
+from sb3_latent_safe.common.latent.sequence_replay_buffer import SequenceReplayBuffer
+from sb3_latent_safe.common.latent.type_aliases import SequenceBatch
+from sb3_latent_safe.common.latent.world_model import RSSMState, WorldModelConfig
 from sb3_latent_safe.common.monitor import step_cost
 from sb3_latent_safe.common.persistence import PersistenceMixin, atomic_write
-from sb3_latent_safe.common.type_aliases import SequenceBatch
 from sb3_latent_safe.common.validation import InputCheckMixin
-from sb3_latent_safe.common.world_model import RSSMState, WorldModelConfig
 from sb3_latent_safe.latent_swppo.imagination import (
     Imagined,
     action_statistics,
@@ -147,7 +147,7 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         EMA); None: the online critic (checkpoints from before the option)
     :param buffer_size: real steps kept in the replay buffer, over all envs (SB3's convention)
     :param world_model_kwargs: ``preset`` (``"default"``, ``"paper"``) and overrides of
-        :class:`~sb3_latent_safe.common.world_model.WorldModelConfig` (sizes, loss scales, ``learning_rate``)
+        :class:`~sb3_latent_safe.common.latent.world_model.WorldModelConfig` (sizes, loss scales, ``learning_rate``)
     :param barrier_coef: ``beta`` of Eq. 12, the weight of ``L_b`` in the actor's loss (> 0; LatentPPO: 0)
     :param eta: margin ``eta`` of Eq. 9
     :param alpha: slope of the linear class-K function of the derivative condition, in (0, 1]

@@ -3,7 +3,7 @@
 
 The policy owns three parts, each with its own optimizer:
 
-- ``world_model`` (:class:`~sb3_latent_safe.common.world_model.LatentWorldModel`, ``world_model_optimizer``):
+- ``world_model`` (:class:`~sb3_latent_safe.common.latent.world_model.LatentWorldModel`, ``world_model_optimizer``):
   encodes BEV frames and filters them into the latent state ``z_t = (h_t, s_t)``;
 - the actor and critic of SB3's ``ActorCriticPolicy`` (``optimizer``): MLPs on the latent features
   ``[h_t, s_t]``, an action distribution and a value ``v(z_t)``. ``action_dist`` picks the distribution:
@@ -37,8 +37,8 @@ from torch import nn
 
 from sb3_latent_safe.common.barrier import BarrierNetwork
 from sb3_latent_safe.common.distributions import BetaDistribution, BoundedNormalDistribution
+from sb3_latent_safe.common.latent.world_model import LatentWorldModel, RSSMState
 from sb3_latent_safe.common.validation import check_observation
-from sb3_latent_safe.common.world_model import LatentWorldModel, RSSMState
 
 __all__ = ["ACTION_DISTRIBUTIONS", "BEVPolicy", "LatentFeatures"]
 
@@ -77,7 +77,7 @@ class BEVPolicy(ActorCriticPolicy):
     :param optimizer_class: optimizer of the actor-critic and of the barrier
     :param optimizer_kwargs: its keyword arguments, without the learning rate
     :param world_model_kwargs: ``preset`` (``"default"`` or ``"paper"``) and any field of
-        :class:`~sb3_latent_safe.common.world_model.WorldModelConfig` (its ``learning_rate`` drives
+        :class:`~sb3_latent_safe.common.latent.world_model.WorldModelConfig` (its ``learning_rate`` drives
         ``world_model_optimizer``)
     :param barrier_kwargs: ``net_arch`` and ``activation_fn`` of the
         :class:`~sb3_latent_safe.common.barrier.BarrierNetwork`

@@ -1,0 +1,403 @@
+"""
+The latent world model: encoder, RSSM, decoder and the reward, cost and continuation heads, with the loss of Eq. 5.
+
+Build it from a preset and overrides, as an algorithm's ``world_model_kwargs`` would::
+
+    model = LatentWorldModel(env.observation_space, env.action_space, preset="default", device="auto")
+    model = LatentWorldModel(obs_space, act_space, **dict(preset="paper", belief_size=300))
+    optimizer = model.make_optimizer()
+    batch = replay_buffer.sample(16, 32)
+    metrics, posterior = model.update(batch, optimizer)   # one gradient step; posterior (B, L) detached
+"""
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.utils import get_device
+from torch import nn
+
+from sb3_latent_safe.common.latent.type_aliases import SequenceBatch
+from sb3_latent_safe.common.latent.world_model.losses import (
+    RECON_LOSSES,
+    bernoulli_loss,
+    gaussian_entropy,
+    masked_mean,
+    reconstruction_loss,
+)
+from sb3_latent_safe.common.latent.world_model.networks import ACTIVATIONS, ConvDecoder, ConvEncoder, mlp
+from sb3_latent_safe.common.latent.world_model.rssm import RSSM, RSSMState
+
+__all__ = ["LOSS_TERMS", "PRESETS", "LatentWorldModel", "WorldModelConfig", "WorldModelLoss"]
+
+LOSS_TERMS = ("kl", "recon", "reward", "cost", "cont")
+
+
+def _default_scales() -> dict[str, float]:
+    # Unit weights, as Eq. 5. Weighting reward and cost x10 (with free nats 3 and lr 1e-3) trained the cost head
+    # faster in benchmarks/world_model.py, but then the LaneKeep learning test and the barrier-separation test of
+    # tests/test_latent_swppo.py failed; the RL-validated settings stay the default.
+    return {name: 1.0 for name in LOSS_TERMS}
+
+
+@dataclass(frozen=True)
+class WorldModelConfig:
+    """
+    Sizes and loss settings of :class:`LatentWorldModel`. Start from a preset with :meth:`from_preset`.
+
+    :param encoder_channels: conv channels of the encoder, each layer stride 2 (the decoder mirrors them)
+    :param kernel_size: kernel of the (transposed) convolutions
+    :param embed_dim: linear layer after the convs (paper: 1024); ``None`` uses the flattened conv output
+    :param belief_size: GRU belief ``h`` (paper: 200)
+    :param state_size: Gaussian stochastic state ``s`` (paper: 30)
+    :param rssm_hidden_size: dense layers around the GRU (paper: 256)
+    :param head_hidden_size: units per hidden layer of the reward, cost and continuation heads (paper: 128)
+    :param head_layers: hidden layers per head (paper: 3)
+    :param activation: ``"elu"``, ``"relu"``, ``"silu"`` or ``"tanh"``
+    :param layer_norm: LayerNorm before the activation of every hidden dense layer (RSSM and heads), as in
+        DreamerV2/V3; much faster early learning of the heads through the latent (not in the paper)
+    :param min_std: floor of the stochastic state's std
+    :param free_nats: per-step floor of each KL term (no gradient below it)
+    :param kl_balance: weight of ``KL(sg(post) || prior)`` (trains the prior) against ``KL(post || sg(prior))``
+    :param recon_loss: ``"balanced_bce"`` (per-channel foreground-balanced BCE, keeps small cars), ``"bce"`` or ``"mse"``
+    :param foreground_share: in ``"balanced_bce"``, the share of a channel's weight on its foreground pixels
+    :param cost_pos_weight: weight of the ``cost = 1`` term of the cost head's BCE (costs are rare)
+    :param loss_scales: weight of each term in the total: keys ``kl``, ``recon``, ``reward``, ``cost``, ``cont``
+        (missing keys keep 1.0)
+    :param learning_rate: Adam learning rate of :meth:`LatentWorldModel.make_optimizer`
+    :param adam_eps: Adam epsilon
+    :param max_grad_norm: gradient-norm clip of :meth:`LatentWorldModel.update`
+    """
+
+    encoder_channels: tuple[int, ...] = (8, 16, 32, 64)
+    kernel_size: int = 3
+    embed_dim: int | None = None
+    belief_size: int = 200
+    state_size: int = 30
+    rssm_hidden_size: int = 200
+    head_hidden_size: int = 128
+    head_layers: int = 3
+    activation: str = "elu"
+    layer_norm: bool = True
+    min_std: float = 0.1
+    free_nats: float = 1.0
+    kl_balance: float = 0.8
+    recon_loss: str = "balanced_bce"
+    foreground_share: float = 0.5
+    cost_pos_weight: float = 1.0
+    loss_scales: dict[str, float] = field(default_factory=_default_scales)
+    learning_rate: float = 6e-4
+    adam_eps: float = 1e-5
+    max_grad_norm: float = 100.0
+
+    def __post_init__(self) -> None:
+        # YAML gives lists; a frozen dataclass needs object.__setattr__ to normalise them
+        object.__setattr__(self, "encoder_channels", tuple(int(c) for c in self.encoder_channels))
+        unknown = set(self.loss_scales) - set(LOSS_TERMS)
+        if unknown:
+            raise ValueError(f"loss_scales has unknown keys {sorted(unknown)}; valid keys are {list(LOSS_TERMS)}")
+        object.__setattr__(self, "loss_scales", {**_default_scales(), **self.loss_scales})
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {list(ACTIVATIONS)}, got {self.activation!r}")
+        if self.recon_loss not in RECON_LOSSES:
+            raise ValueError(f"recon_loss must be one of {RECON_LOSSES}, got {self.recon_loss!r}")
+        if not 0.0 < self.foreground_share < 1.0:
+            raise ValueError(f"foreground_share must be in (0, 1), got {self.foreground_share}")
+        if not 0.0 <= self.kl_balance <= 1.0:
+            raise ValueError(f"kl_balance must be in [0, 1], got {self.kl_balance}")
+        if not self.encoder_channels:
+            raise ValueError("encoder_channels must hold at least one layer")
+        if self.kernel_size not in (3, 4, 5):
+            raise ValueError(f"kernel_size must be 3, 4 or 5, got {self.kernel_size}")
+        if self.cost_pos_weight <= 0:
+            raise ValueError(f"cost_pos_weight must be > 0, got {self.cost_pos_weight}")
+
+    @classmethod
+    def from_preset(cls, preset: str = "default", **overrides: Any) -> "WorldModelConfig":
+        """
+        :param preset: a key of :data:`PRESETS`
+        :param overrides: any field of this class
+        :return: the preset's config with ``overrides`` applied
+        """
+        if preset not in PRESETS:
+            raise ValueError(f"unknown world-model preset {preset!r}; choose one of {list(PRESETS)}")
+        cls._check_names(overrides)
+        return cls(**{**PRESETS[preset], **overrides})
+
+    @classmethod
+    def resolve(cls, preset: "str | WorldModelConfig" = "default", **overrides: Any) -> "WorldModelConfig":
+        """
+        The one resolver of a world-model ``preset`` argument: :class:`LatentWorldModel` builds its config with it, and
+        the latent algorithms check their ``world_model_kwargs`` with it.
+
+        :param preset: a key of :data:`PRESETS`, or a :class:`WorldModelConfig` to start from
+        :param overrides: any field of this class
+        :return: the preset's config (or a copy of the given one) with ``overrides`` applied
+        """
+        if isinstance(preset, WorldModelConfig):
+            cls._check_names(overrides)
+            return dataclasses.replace(preset, **overrides)
+        return cls.from_preset(preset, **overrides)
+
+    @classmethod
+    def _check_names(cls, overrides: dict[str, Any]) -> None:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(overrides) - names
+        if unknown:
+            raise TypeError(f"unknown world-model arguments {sorted(unknown)}; valid ones are {sorted(names)}")
+
+
+#: ``paper``: the sizes of section 5.2 (ReLU, no LayerNorm). ``default`` (the field defaults above): 4x narrower convs
+#: (8-16-32-64) without the 1024 linear, and LayerNorm, sized for a 2-core CPU; belief, state and heads as the paper.
+#: Loss settings (free nats, scales, learning rate) are shared. ``benchmarks/results/world_model.txt`` times both.
+PRESETS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "paper": dict(
+        encoder_channels=(32, 64, 128, 256),
+        kernel_size=3,
+        embed_dim=1024,
+        belief_size=200,
+        state_size=30,
+        rssm_hidden_size=256,
+        head_hidden_size=128,
+        head_layers=3,
+        activation="relu",
+        layer_norm=False,
+    ),
+}
+
+
+class WorldModelLoss(NamedTuple):
+    """
+    :param total: the scalar to minimise, ``sum(loss_scales[k] * terms[k])``
+    :param terms: unscaled loss terms (scalars with gradients), keys :data:`LOSS_TERMS`
+    :param metrics: diagnostics as floats
+    :param posterior: posterior states of the batch, leading shape ``(B, L)`` (with gradients)
+    """
+
+    total: th.Tensor
+    terms: dict[str, th.Tensor]
+    metrics: dict[str, float]
+    posterior: RSSMState
+
+
+class LatentWorldModel(nn.Module):
+    """
+    RSSM world model on channel-first ``uint8`` frames (paper section 4.2, Eq. 5).
+
+    :param observation_space: ``Box`` of frames ``(C, H, W)``, ``uint8``; ``H`` and ``W`` multiples of
+        ``2 ** len(encoder_channels)`` (32, 64 and 128 work with the presets)
+    :param action_space: ``Box`` of actions ``(A,)``; its bounds clip the actions fed to the dynamics
+    :param preset: ``"default"``, ``"paper"`` or a :class:`WorldModelConfig`
+    :param device: ``"auto"``, ``"cpu"``, ``"cuda"``, ...
+    :param overrides: fields of :class:`WorldModelConfig` that replace the preset's
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Box,
+        action_space: spaces.Box,
+        preset: str | WorldModelConfig = "default",
+        device: th.device | str = "auto",
+        **overrides: Any,
+    ):
+        super().__init__()
+        if not isinstance(observation_space, spaces.Box) or len(observation_space.shape) != 3:
+            raise ValueError(f"observation_space must be a Box of channel-first frames (C, H, W), got {observation_space}")
+        if observation_space.dtype != np.uint8:
+            raise TypeError(f"observation_space must have dtype uint8, got {observation_space.dtype}")
+        if not isinstance(action_space, spaces.Box) or len(action_space.shape) != 1:
+            raise ValueError(f"action_space must be a 1-D Box, got {action_space}")
+        config = WorldModelConfig.resolve(preset, **overrides)
+        self.config = config
+        self.observation_space = observation_space
+        self.action_space = action_space
+        self.obs_shape: tuple[int, int, int] = tuple(observation_space.shape)  # type: ignore[assignment]
+        channels, height, width = self.obs_shape
+        action_dim = int(action_space.shape[0])
+        activation = ACTIVATIONS[config.activation]
+
+        self.encoder = ConvEncoder(
+            channels, height, width, config.encoder_channels, config.kernel_size, config.embed_dim, activation
+        )
+        self.rssm = RSSM(
+            action_dim,
+            self.encoder.embed_dim,
+            belief_size=config.belief_size,
+            state_size=config.state_size,
+            hidden_size=config.rssm_hidden_size,
+            activation=activation,
+            min_std=config.min_std,
+            action_low=th.as_tensor(action_space.low, dtype=th.float32),
+            action_high=th.as_tensor(action_space.high, dtype=th.float32),
+            layer_norm=config.layer_norm,
+        )
+        feature_dim = self.rssm.feature_dim
+        self.decoder = ConvDecoder(
+            feature_dim, channels, height, width, config.encoder_channels, config.kernel_size, activation
+        )
+
+        def head() -> nn.Sequential:
+            return mlp(feature_dim, 1, config.head_hidden_size, config.head_layers, activation, config.layer_norm)
+
+        self.reward_head = head()
+        self.cost_head = head()
+        self.cont_head = head()
+        self.to(get_device(device))
+
+    @property
+    def device(self) -> th.device:
+        """Device of the parameters."""
+        return self.rssm.action_low.device
+
+    @property
+    def feature_dim(self) -> int:
+        """Size of the latent features ``[belief, state]``."""
+        return self.rssm.feature_dim
+
+    # ----- encoding and heads -------------------------------------------------------------------------------------
+
+    def encode(self, obs: th.Tensor) -> th.Tensor:
+        """
+        :param obs: frames ``(..., C, H, W)``, ``uint8`` (as stored; scaled to [-0.5, 0.5] here)
+        :return: embeddings ``(..., E)``
+        """
+        if obs.dtype != th.uint8:
+            raise TypeError(f"obs must be uint8 frames (..., C, H, W), got dtype {obs.dtype}")
+        if tuple(obs.shape[-3:]) != self.obs_shape:
+            raise ValueError(f"obs must have shape (..., {', '.join(map(str, self.obs_shape))}), got {tuple(obs.shape)}")
+        lead = obs.shape[:-3]
+        frames = obs.reshape(-1, *self.obs_shape).float().mul_(1.0 / 255.0).sub_(0.5)  # (..., C, H, W) -> (N, C, H, W)
+        return self.encoder(frames).reshape(*lead, -1)
+
+    def decode(self, features: th.Tensor) -> th.Tensor:
+        """
+        :param features: ``(..., F)``
+        :return: per-pixel logits ``(..., C, H, W)``; ``255 * sigmoid(logits)`` is the reconstructed frame
+        """
+        lead = features.shape[:-1]
+        return self.decoder(features.reshape(-1, features.shape[-1])).reshape(*lead, *self.obs_shape)
+
+    def features(self, state: RSSMState) -> th.Tensor:
+        """:return: ``[belief, stoch]`` of ``state`` (see :meth:`RSSM.features`)"""
+        return self.rssm.features(state)
+
+    def reward(self, features: th.Tensor) -> th.Tensor:
+        """:return: predicted reward ``r_t`` received on arriving at the latent state, ``(...)``"""
+        return self.reward_head(features).squeeze(-1)
+
+    def cost_logits(self, features: th.Tensor) -> th.Tensor:
+        """:return: logits of ``P(c_t = 1)``, ``(...)``"""
+        return self.cost_head(features).squeeze(-1)
+
+    def cost_probability(self, features: th.Tensor) -> th.Tensor:
+        """:return: ``P(c_t = 1)``, ``(...)``"""
+        return th.sigmoid(self.cost_logits(features))
+
+    def cont_logits(self, features: th.Tensor) -> th.Tensor:
+        """:return: logits of ``P(cont_t = 1)`` with ``cont = 1 - is_terminal``, ``(...)``"""
+        return self.cont_head(features).squeeze(-1)
+
+    def continuation_probability(self, features: th.Tensor) -> th.Tensor:
+        """:return: ``P(the episode goes on after this state)``, ``(...)``"""
+        return th.sigmoid(self.cont_logits(features))
+
+    # ----- loss and training --------------------------------------------------------------------------------------
+
+    def compute_loss(self, batch: SequenceBatch) -> WorldModelLoss:
+        """
+        Eq. 5 on a batch of chunks (see :mod:`sb3_latent_safe.common.latent.world_model.losses` for each term). The reward
+        and cost terms skip ``is_first`` rows, whose reward and cost are placeholders (zeros).
+
+        :param batch: ``(B, L, ...)`` tensors on :attr:`device`
+        :return: total, terms, metrics and the posterior states
+        """
+        cfg = self.config
+        obs, actions, rewards, costs, is_first, is_terminal = batch
+        batch_size, length = obs.shape[:2]
+        for name, value in zip(SequenceBatch._fields[1:], batch[1:], strict=True):
+            assert value.shape[:2] == (batch_size, length), f"{name} has shape {tuple(value.shape)}, expected (B, L) first"
+
+        embed = self.encode(obs)  # (B, L, E)
+        post, prior = self.rssm.observe(embed, actions, is_first)
+        feat = self.features(post)  # (B, L, F)
+        kl_loss, kl_value = self.rssm.kl_loss(post, prior, cfg.free_nats, cfg.kl_balance)
+
+        logits = self.decode(feat)  # (B, L, C, H, W)
+        recon_loss = reconstruction_loss(logits.flatten(0, 1), obs.flatten(0, 1), cfg.recon_loss, cfg.foreground_share)
+
+        valid = ~is_first
+        reward_pred = self.reward(feat)
+        reward_loss = masked_mean((reward_pred - rewards).pow(2), valid)
+        cost_logit = self.cost_logits(feat)
+        cost_loss = masked_mean(bernoulli_loss(cost_logit, costs, cfg.cost_pos_weight), valid)
+        cont_target = 1.0 - is_terminal.float()
+        cont_logit = self.cont_logits(feat)
+        cont_loss = bernoulli_loss(cont_logit, cont_target).mean()
+
+        terms = {"kl": kl_loss, "recon": recon_loss.mean(), "reward": reward_loss, "cost": cost_loss, "cont": cont_loss}
+        assert terms.keys() == cfg.loss_scales.keys(), (terms.keys(), cfg.loss_scales.keys())
+        total = sum(cfg.loss_scales[name] * term for name, term in terms.items())
+
+        with th.no_grad():
+            cost_prob = th.sigmoid(cost_logit)
+            diagnostics = {
+                "kl": kl_value.mean(),
+                "prior_entropy": gaussian_entropy(prior.std).mean(),
+                "post_entropy": gaussian_entropy(post.std).mean(),
+                # on the first chunk only: a full-batch pass over the frames costs about 5% of an update on a CPU
+                "recon_mse": (th.sigmoid(logits[0]) - obs[0].float() / 255.0).pow(2).mean(),
+                "reward_mae": masked_mean((reward_pred - rewards).abs(), valid),
+                "cost_rate": masked_mean(costs, valid),
+                "cost_pred_rate": masked_mean(cost_prob, valid),
+                "cost_accuracy": masked_mean(((cost_prob > 0.5).float() == (costs > 0.5).float()).float(), valid),
+                "cont_accuracy": ((cont_logit > 0).float() == cont_target).float().mean(),
+            }
+            diagnostics |= {f"{name}_loss": term.detach() for name, term in terms.items()}
+            values = th.stack(list(diagnostics.values())).tolist()  # one device sync for all metrics
+        metrics = dict(zip(diagnostics, values, strict=True))
+        return WorldModelLoss(total, terms, metrics, post)
+
+    def loss(self, batch: SequenceBatch) -> tuple[th.Tensor, dict[str, th.Tensor], dict[str, float]]:
+        """
+        :param batch: ``(B, L, ...)`` tensors on :attr:`device`
+        :return: ``(total, terms, metrics)`` of :meth:`compute_loss`
+        """
+        total, terms, metrics, _ = self.compute_loss(batch)
+        return total, terms, metrics
+
+    def make_optimizer(self, learning_rate: float | None = None, **adam_kwargs: Any) -> th.optim.Adam:
+        """
+        :param learning_rate: Adam learning rate; ``config.learning_rate`` if ``None``
+        :param adam_kwargs: more keyword arguments of ``th.optim.Adam`` (``eps`` defaults to ``config.adam_eps``)
+        :return: an Adam optimizer over every parameter of the model
+        """
+        lr = self.config.learning_rate if learning_rate is None else learning_rate
+        return th.optim.Adam(self.parameters(), lr=lr, **{"eps": self.config.adam_eps, **adam_kwargs})
+
+    def update(
+        self, batch: SequenceBatch, optimizer: th.optim.Optimizer, max_grad_norm: float | None = None
+    ) -> tuple[dict[str, float], RSSMState]:
+        """
+        One gradient step on Eq. 5.
+
+        :param batch: ``(B, L, ...)`` tensors on :attr:`device`
+        :param optimizer: e.g. from :meth:`make_optimizer`
+        :param max_grad_norm: gradient-norm clip; ``config.max_grad_norm`` if ``None``
+        :return: the metrics (with ``grad_norm``) and the detached posterior states ``(B, L)``, the start states of
+            imagination
+        """
+        self.train()
+        total, _, metrics, post = self.compute_loss(batch)
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        clip = self.config.max_grad_norm if max_grad_norm is None else max_grad_norm
+        metrics["grad_norm"] = float(nn.utils.clip_grad_norm_(self.parameters(), clip))
+        optimizer.step()
+        return metrics, post.detach()
+
+    def extra_repr(self) -> str:
+        return f"obs_shape={self.obs_shape}, config={self.config}"
