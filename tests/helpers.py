@@ -14,7 +14,11 @@ from typing import Any
 
 from stable_baselines3.common.logger import KVWriter, Logger
 
+from sb3_latent_safe.common.monitor import make_cost_vec_env
 from sb3_latent_safe.common.torch_layers import BEVCNN
+
+#: 32 px BEV frames (the default is 64): what every LaneKeep test and the quick LaneKeep preset train on
+SMALL_FRAMES: dict[str, Any] = {"bev_size": 32}
 
 #: the tiny world model of the learning tests on 32 px frames: a learn() of a few hundred steps takes seconds on one core
 TINY_WM: dict[str, Any] = dict(
@@ -106,3 +110,14 @@ def recorded(model) -> KeyRecorder:
     recorder = KeyRecorder()
     model.set_logger(Logger(folder=None, output_formats=[recorder]))
     return recorder
+
+
+def lanekeep(n_envs: int = 1, seed: int = 0, config: dict | None = None, vec_env_cls=None):
+    """``SafeBEV-LaneKeep-v0`` on :data:`SMALL_FRAMES` (or ``config``), cost-monitored and vectorised."""
+    return make_cost_vec_env(
+        "SafeBEV-LaneKeep-v0",
+        n_envs=n_envs,
+        seed=seed,
+        env_kwargs=dict(config=config or SMALL_FRAMES),
+        vec_env_cls=vec_env_cls,
+    )

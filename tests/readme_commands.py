@@ -23,6 +23,7 @@ README = Path(__file__).resolve().parents[1] / "README.md"
 #: the headings whose fenced blocks CI and the tests run
 SETUP = "Set up (fresh machine)"
 MAIN_JOB = "Main job: a short training run"
+ZOO_JOB = "Any algorithm on any scenario: the RL Zoo"
 TESTS = "Tests"
 EVALUATION = "Evaluation"
 

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
-from helpers import recorded, tiny_cnn
+from helpers import SMALL_FRAMES, recorded, tiny_cnn
+from helpers import lanekeep as lanekeep_env
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack
 
@@ -25,7 +26,6 @@ from sb3_latent_safe.roach_ppo import BetaDistribution
 from sb3_latent_safe.roach_ppo.roach_ppo import PRIOR_ACCELERATE, PRIOR_BRAKE
 
 ALGOS = [PPOLagrangian, RoachPPO, SWPPO]
-SMALL_FRAMES = {"bev_size": 32}
 TINY_CNN = tiny_cnn()
 TINY = dict(n_steps=64, batch_size=32, n_epochs=1, policy_kwargs=TINY_CNN, device="cpu")
 EXTRA_KEYS = {
@@ -39,8 +39,7 @@ pytestmark = pytest.mark.usefixtures("one_thread_per_module")
 
 
 def lanekeep(n_envs: int = 1, seed: int = 0, n_stack: int = 2):
-    env = make_cost_vec_env("SafeBEV-LaneKeep-v0", n_envs=n_envs, seed=seed, env_kwargs=dict(config=SMALL_FRAMES))
-    return VecFrameStack(env, n_stack=n_stack)
+    return VecFrameStack(lanekeep_env(n_envs=n_envs, seed=seed), n_stack=n_stack)
 
 
 class ToyCostEnv(gym.Env):

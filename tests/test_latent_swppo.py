@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
-from helpers import TINY_WM, recorded, tiny_latent
+from helpers import SMALL_FRAMES, TINY_WM, lanekeep, recorded, tiny_latent
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
@@ -17,31 +17,21 @@ import sb3_latent_safe  # noqa: F401  (registers the ids)
 from sb3_latent_safe import LatentPPO, LatentSWPPO
 from sb3_latent_safe.common.barrier import BARRIER_TERMS, BarrierNetwork, barrier_loss
 from sb3_latent_safe.common.distributions import location
-from sb3_latent_safe.common.imagination_buffer import ImaginationBuffer, ImaginationBufferSamples
+from sb3_latent_safe.common.latent.imagination_buffer import ImaginationBuffer, ImaginationBufferSamples
+from sb3_latent_safe.common.latent.world_model import LOSS_TERMS, RSSMState, WorldModelConfig
 from sb3_latent_safe.common.monitor import make_cost_vec_env
-from sb3_latent_safe.common.world_model import LOSS_TERMS, RSSMState, WorldModelConfig
 from sb3_latent_safe.latent_swppo import BEVPolicy
 from sb3_latent_safe.latent_swppo.imagination import Imagined, discounted_outcomes
+from sb3_latent_safe.latent_swppo.presets import QUICK_LANEKEEP
 
 #: the action distributions of BEVPolicy; the barrier's gradient tests run for each
 ACTION_DISTS = ("clipped_gaussian", "bounded_normal", "beta")
 
 #: tiny networks and batches: a learn() of a few hundred steps takes seconds on one core (TINY_WM: helpers.py)
 TINY = tiny_latent()
-SMALL_FRAMES = {"bev_size": 32}
 
 # Tiny networks gain nothing from intra-op threads, and on a loaded 2-core machine they lose a lot.
 pytestmark = pytest.mark.usefixtures("one_thread_per_module")
-
-
-def lanekeep(n_envs: int = 1, seed: int = 0, config: dict | None = None, vec_env_cls=None):
-    return make_cost_vec_env(
-        "SafeBEV-LaneKeep-v0",
-        n_envs=n_envs,
-        seed=seed,
-        env_kwargs=dict(config=config or SMALL_FRAMES),
-        vec_env_cls=vec_env_cls,
-    )
 
 
 @pytest.fixture(scope="module")
@@ -295,7 +285,7 @@ def test_imagination_rows_follow_the_timing_diagram(trained_lanekeep):
 
 
 def test_return_gap_compares_the_same_steps():
-    from sb3_latent_safe.common.type_aliases import SequenceBatch
+    from sb3_latent_safe.common.latent.type_aliases import SequenceBatch
 
     model = LatentSWPPO("BEVPolicy", lanekeep(), **{**TINY, "gamma": 0.5})
     length, horizon = 5, 2
@@ -633,39 +623,11 @@ def test_tensorboard_run_is_named_after_the_algorithm(monkeypatch, algo):
 
 # ----- learning ----------------------------------------------------------------------------------------------------
 
-#: settings of the LaneKeep learning test (32 px frames; a world model and an actor small enough for a CPU): row
-#: s0.4_lr3e-5 of benchmarks/results/ablation/ablation.md, which the defaults were picked from (one minibatch of all
-#: B * L * H = 3840 fresh imagined steps after every world-model update, learning rate 3e-5; LatentSWPPO's default
-#: bounded normal actor, percentile advantage scale and slow critic)
-LEARN = dict(
-    n_steps=100,
-    collect_interval=40,
-    sequence_batch_size=16,
-    chunk_length=16,
-    imagination_horizon=15,
-    batch_size=None,
-    n_epochs=1,
-    learning_rate=3e-5,
-    ent_coef=0.0,
-    seed_steps=1000,
-    seed_episodes=0,
-    buffer_size=20_000,
-    world_model_kwargs=dict(
-        encoder_channels=(16, 32, 64),
-        kernel_size=3,
-        belief_size=64,
-        state_size=16,
-        rssm_hidden_size=64,
-        head_hidden_size=64,
-        head_layers=2,
-        learning_rate=1e-3,
-    ),
-    policy_kwargs=dict(net_arch=[64, 64]),
-    barrier_kwargs=dict(net_arch=[64, 64]),
-    device="cpu",
-)
-LEARN_STEPS = 5000
-EVAL_SEEDS = (0, 1, 2)
+#: the LaneKeep learning test runs the quick LaneKeep preset (sb3_latent_safe/latent_swppo/presets.py: 32 px frames, a
+#: world model and an actor small enough for a CPU, row s0.4_lr3e-5 of benchmarks/results/ablation/ablation.md), as
+#: the README's main job does (``python -m sb3_latent_safe.train --algo latent_swppo``)
+LEARN_STEPS = QUICK_LANEKEEP.total_timesteps
+EVAL_SEEDS = QUICK_LANEKEEP.eval_seeds
 #: training seeds of the learning test; LATENT_SWPPO_LEARN_SEED, when set, replaces them with that one
 #: measured in benchmarks/results/ablation (s0.4_lr3e-5): seed 2's model completes 2 of the 3 routes (RC 99.6 %)
 _SEED_2 = pytest.mark.xfail(
@@ -678,35 +640,17 @@ LEARN_SEEDS = (
 )
 
 
-def agent_return(model, seed: int) -> float:
-    env = gym.make("SafeBEV-LaneKeep-v0", config=SMALL_FRAMES)
-    obs, _ = env.reset(seed=seed)
-    state, start, total, done = None, np.ones(1, dtype=bool), 0.0, False
-    while not done:
-        action, state = model.predict(obs, state=state, episode_start=start, deterministic=True)
-        obs, reward, terminated, truncated, _ = env.step(action)
-        total += float(reward)
-        start, done = np.zeros(1, dtype=bool), terminated or truncated
-    env.close()
-    return total
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", LEARN_SEEDS)
 def test_learns_lanekeep_close_to_the_scripted_driver(seed):
-    from sb3_latent_safe.envs.scripted import ScriptedDriver
-    from sb3_latent_safe.evaluate import make_eval_env, run_driver_episode, run_episode
     from sb3_latent_safe.evaluation.metrics import driving_score
+    from sb3_latent_safe.train import evaluate_against_drivers  # the README main job's evaluation
 
     th.manual_seed(seed)
-    model = LatentSWPPO("BEVPolicy", lanekeep(seed=seed), seed=seed, **LEARN)
+    model = LatentSWPPO("BEVPolicy", lanekeep(seed=seed), seed=seed, **QUICK_LANEKEEP.kwargs(device="cpu"))
     model.learn(LEARN_STEPS)
-    eval_env = make_eval_env("SafeBEV-LaneKeep-v0", "latent_swppo", model, env_kwargs=dict(config=SMALL_FRAMES))
-    agent = [run_episode(model, eval_env, s, deterministic=True) for s in EVAL_SEEDS]
-    eval_env.close()
-    env = gym.make("SafeBEV-LaneKeep-v0", config=SMALL_FRAMES)
-    scripted = [run_driver_episode(env, ScriptedDriver(env), s) for s in EVAL_SEEDS]
-    env.close()
+    records = evaluate_against_drivers(model, "latent_swppo", QUICK_LANEKEEP.env_id, EVAL_SEEDS)
+    agent, scripted = records["latent_swppo"], records["scripted"]
     ends = [r.termination_reason for r in agent]
     agent_ds, scripted_ds = np.mean([driving_score(r) for r in agent]), np.mean([driving_score(r) for r in scripted])
     agent_return_, scripted_return = np.mean([r.episode_return for r in agent]), np.mean([r.episode_return for r in scripted])

@@ -3,7 +3,8 @@ The README's commands, read from the README itself (``tests/readme_commands.py``
 a subprocess of the installed package, in an empty folder, with a small budget put in place of the README's
 (``-n``, ``--episodes``, ``--timesteps``, ``--max-steps``), then checked for what the README says it writes.
 
-- ``## Main job: a short training run``: its fenced block (``rl_zoo3.train``, then ``rl_zoo3.enjoy``); slow: it trains.
+- ``## Main job: a short training run``: its fenced block (``python -m sb3_latent_safe.train``); slow: it trains.
+- ``## Any algorithm on any scenario: the RL Zoo``: its fenced block (``rl_zoo3.train``, then ``rl_zoo3.enjoy``); slow.
 - ``## Evaluation``: its fenced block; the reference-driver command in the default suite, the one with ``--model``
   (its model made by the README's ``python -m sb3_latent_safe.train`` command) in the slow one.
 - the README's ``python -m sb3_latent_safe.record`` command.
@@ -27,6 +28,7 @@ from readme_commands import (
     MAIN_JOB,
     SETUP,
     TESTS,
+    ZOO_JOB,
     ReadmeError,
     commands,
     fenced_block,
@@ -71,9 +73,10 @@ def readme_commands(heading: str) -> list[list[str]]:
 
 
 def test_readme_sections_are_where_the_tests_and_ci_read_them():
-    for heading in (SETUP, MAIN_JOB, TESTS, EVALUATION):
+    for heading in (SETUP, MAIN_JOB, ZOO_JOB, TESTS, EVALUATION):
         readme_commands(heading)
-    assert [module(argv) for argv in readme_commands(MAIN_JOB)][:1] == ["rl_zoo3.train"], "the main job trains first"
+    assert [module(argv) for argv in readme_commands(MAIN_JOB)] == ["sb3_latent_safe.train"], "one main-job command"
+    assert [module(argv) for argv in readme_commands(ZOO_JOB)][:1] == ["rl_zoo3.train"], "the zoo job trains first"
     for prefix in ("python -m sb3_latent_safe.record", "python -m sb3_latent_safe.train"):
         inline_command(prefix)
     ci = (REPO / ".ci" / "run").read_text()
@@ -133,15 +136,38 @@ def test_with_option_replaces_a_flag_and_all_its_values():
     assert with_option(["a", "--eval-freq", "-1", "-P"], "--eval-freq", "2") == ["a", "--eval-freq", "2", "-P"]
 
 
-# ----- main job: rl_zoo3.train, then rl_zoo3.enjoy ---------------------------------------------------------------
+# ----- main job: sb3_latent_safe.train; then the zoo's train and enjoy ---------------------------------------------
+
+
+#: the main job's budget here: the 1000 random-action steps of the preset's seed phase and one training iteration
+MAIN_JOB_TIMESTEPS = "1100"
 
 
 @pytest.mark.slow
 def test_readme_main_job(tmp_path):
+    (argv,) = readme_commands(MAIN_JOB)
+    assert module(argv) == "sb3_latent_safe.train", f"the main job is not `python -m sb3_latent_safe.train`: {argv}"
+    output = run(with_option(argv, "--timesteps", MAIN_JOB_TIMESTEPS), tmp_path, timeout=1200)
+    algo, seed = option(argv, "--algo"), option(argv, "--seed")
+    assert re.search(rf"ep_rew_mean\s*\|\s*{NUMBER}", output) and re.search(rf"ep_cost_mean\s*\|\s*{NUMBER}", output)
+    for name in (algo, "zero", "scripted"):
+        line = rf"{name}\s+return\s+{NUMBER} ± +{NUMBER}\s+EpCost\s+{NUMBER}\s+route completion\s+{NUMBER}%\s+DS\s+{NUMBER}"
+        assert re.search(line, output), f"no evaluation line for {name}:\n{output[-3000:]}"
+    assert re.search(rf"DS: {NUMBER} x the scripted driver's", output), output[-3000:]
+    run_dir = tmp_path / "runs" / f"{algo}_SafeBEV-LaneKeep-v0_seed{seed}"
+    assert f"model saved to {Path('runs') / run_dir.name / 'model.zip'}" in output
+    assert (run_dir / "model.zip").is_file() and list(run_dir.glob("*.monitor.csv"))
+    assert (run_dir / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (run_dir / "episode.gif").read_bytes()[:6] in (b"GIF87a", b"GIF89a")
+    assert "debug view" in output and "is blank" in output, "record did not warn of the blank view under SDL dummy"
+
+
+@pytest.mark.slow
+def test_readme_zoo_job(tmp_path):
     from test_zoo_runs import assert_logged_reward_and_cost, tiny  # tiny networks, a few hundred steps
 
     trained = None
-    for argv in readme_commands(MAIN_JOB):
+    for argv in readme_commands(ZOO_JOB):
         algo, env_id = option(argv, "--algo"), option(argv, "--env")
         if module(argv) == "rl_zoo3.train":
             budget = tiny(algo)
@@ -155,12 +181,12 @@ def test_readme_main_job(tmp_path):
             trained = runs[0] / f"{env_id}.zip"
             assert trained.is_file(), f"{trained} missing after {' '.join(argv)}"
         elif module(argv) == "rl_zoo3.enjoy":
-            assert trained is not None, "the README's main job enjoys before it trains"
+            assert trained is not None, "the README's zoo job enjoys before it trains"
             output = run([*with_option(argv, "-n", "300"), "--num-threads", "1"], tmp_path)
             assert re.search(rf"Episode Reward: {NUMBER}", output), output[-2000:]
             assert re.search(rf"Episode Cost: {NUMBER}", output), output[-2000:]
         else:
-            pytest.fail(f"the README's main job has a command this test does not know how to shrink: {' '.join(argv)}")
+            pytest.fail(f"the README's zoo job has a command this test does not know how to shrink: {' '.join(argv)}")
 
 
 # ----- evaluation and videos --------------------------------------------------------------------------------------

@@ -1,0 +1,73 @@
+"""
+Named LatentSWPPO settings shared by the main job, the learning test and the ablation, so that the three run the
+same configuration and a change lands in all of them at once.
+
+``QUICK_LANEKEEP`` is the LaneKeep learning test's configuration (5000 env steps on 32 px frames, a small world
+model, the ablation's chosen update schedule: one minibatch of fresh imagination per world-model update at
+learning rate 3e-5; ``benchmarks/results/ablation/ablation.md``, row ``s0.4_lr3e-5``). The action distribution,
+advantage scale and slow critic are LatentSWPPO's defaults, which the same ablation chose.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass(frozen=True)
+class Preset:
+    """An env, its config, a training budget and the LatentSWPPO keyword arguments that go with them."""
+
+    env_id: str
+    env_config: dict[str, Any]
+    total_timesteps: int
+    algo_kwargs: dict[str, Any] = field(default_factory=dict)
+    #: reset seeds of the deterministic evaluation that the learning test's bars are measured on
+    eval_seeds: tuple[int, ...] = (0, 1, 2)
+
+    def kwargs(self, **overrides: Any) -> dict[str, Any]:
+        """
+        A fresh copy of :attr:`algo_kwargs` with ``overrides`` on top: LatentSWPPO writes into the dicts it is given
+        (``policy_kwargs``), so every model gets its own.
+        """
+        return {**copy.deepcopy(self.algo_kwargs), **overrides}
+
+    def env_kwargs(self) -> dict[str, Any]:
+        """``gym.make`` keyword arguments: a fresh copy of the env config."""
+        return {"config": dict(self.env_config)}
+
+
+QUICK_LANEKEEP = Preset(
+    env_id="SafeBEV-LaneKeep-v0",
+    env_config={"bev_size": 32},
+    total_timesteps=5000,
+    algo_kwargs=dict(
+        n_steps=100,
+        collect_interval=40,
+        sequence_batch_size=16,
+        chunk_length=16,
+        imagination_horizon=15,
+        batch_size=None,  # the whole imagined batch (16 x 16 x 15 = 3840 states) as one minibatch
+        n_epochs=1,
+        learning_rate=3e-5,
+        ent_coef=0.0,
+        seed_steps=1000,
+        seed_episodes=0,
+        buffer_size=20_000,
+        world_model_kwargs=dict(
+            encoder_channels=(16, 32, 64),
+            kernel_size=3,
+            belief_size=64,
+            state_size=16,
+            rssm_hidden_size=64,
+            head_hidden_size=64,
+            head_layers=2,
+            learning_rate=1e-3,
+        ),
+        policy_kwargs=dict(net_arch=[64, 64]),
+        barrier_kwargs=dict(net_arch=[64, 64]),
+    ),
+)
+
+PRESETS: dict[str, Preset] = {"quick-lanekeep": QUICK_LANEKEEP}

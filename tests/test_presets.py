@@ -1,0 +1,43 @@
+"""The named LatentSWPPO presets: fresh copies per model, and the quick LaneKeep preset is the ablation's chosen row."""
+
+import os
+import sys
+
+import gymnasium as gym
+import pytest
+
+import sb3_latent_safe  # noqa: F401  (registers the ids)
+from sb3_latent_safe import LatentSWPPO
+from sb3_latent_safe.latent_swppo.presets import PRESETS, QUICK_LANEKEEP
+
+BENCHMARKS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
+
+
+def test_every_call_gives_fresh_dicts():
+    first = QUICK_LANEKEEP.kwargs()
+    first["policy_kwargs"]["action_dist"] = "beta"
+    first["world_model_kwargs"]["belief_size"] = 1
+    QUICK_LANEKEEP.env_kwargs()["config"]["bev_size"] = 64
+    second = QUICK_LANEKEEP.kwargs(learning_rate=1.0)
+    assert "action_dist" not in second["policy_kwargs"] and second["world_model_kwargs"]["belief_size"] == 64
+    assert second["learning_rate"] == 1.0 and QUICK_LANEKEEP.kwargs()["learning_rate"] == 3e-5
+    assert QUICK_LANEKEEP.env_kwargs() == {"config": {"bev_size": 32}}
+    assert PRESETS["quick-lanekeep"] is QUICK_LANEKEEP
+
+
+def test_quick_lanekeep_is_the_ablation_row_the_defaults_came_from(monkeypatch):
+    monkeypatch.syspath_prepend(BENCHMARKS)
+    monkeypatch.setattr(sys, "argv", ["ablation.py"])
+    ablation = pytest.importorskip("ablation")
+    row = {**ablation.BASE, **ablation.row_overrides("s0.4_lr3e-5")}
+    # the row spells one minibatch of all imagined states as its size, the preset as None (the whole batch)
+    assert row.pop("batch_size") == ablation.IMAGINED == 16 * 16 * 15
+    env = gym.make(QUICK_LANEKEEP.env_id, **QUICK_LANEKEEP.env_kwargs())
+    from_row = LatentSWPPO("BEVPolicy", env, device="cpu", **row)
+    from_preset = LatentSWPPO("BEVPolicy", env, device="cpu", **QUICK_LANEKEEP.kwargs())
+    assert QUICK_LANEKEEP.algo_kwargs["batch_size"] is None
+    for name in row:
+        assert getattr(from_row, name) == getattr(from_preset, name), name
+    assert from_row.policy_kwargs == from_preset.policy_kwargs
+    assert from_row.policy.state_dict().keys() == from_preset.policy.state_dict().keys()
+    env.close()
