@@ -1,6 +1,7 @@
 """
 Fresh-venv installs: a regular and an editable install each put the zoo hook in place, uninstall removes it, and the
-hook costs nothing at start-up.
+hook imports nothing at start-up. What it costs in start-up time is measured by ``benchmarks/zoo_hook_startup.py``
+(a benchmark, not a timed test: these machines are shared), with the ``Venv`` and ``copy_source`` of this file.
 
 The venvs reuse the dependencies already installed (torch, rl_zoo3, ...) through a ``.pth`` that names this
 interpreter's site-packages: a plain path line, so the ``.pth`` files there (our own hook, the project's editable
@@ -12,13 +13,10 @@ from __future__ import annotations
 
 import json
 import os
-import random
 import shutil
-import statistics
 import subprocess
 import sys
 import sysconfig
-import time
 from pathlib import Path
 
 import pytest
@@ -73,10 +71,8 @@ class Venv:
         return (dist_info / "RECORD").read_text()
 
 
-@pytest.fixture
-def source(tmp_path) -> Path:
-    """A copy of what a build needs (no build/ or egg-info of the working tree)."""
-    target = tmp_path / "src"
+def copy_source(target: Path) -> Path:
+    """A copy, at ``target``, of what a build needs (no build/ or egg-info of the working tree)."""
     for name in SOURCES:
         path = REPO / name
         if path.is_dir():
@@ -85,6 +81,11 @@ def source(tmp_path) -> Path:
             target.mkdir(exist_ok=True)
             shutil.copy2(path, target / name)
     return target
+
+
+@pytest.fixture
+def source(tmp_path) -> Path:
+    return copy_source(tmp_path / "src")
 
 
 def check_installed(venv: Venv, baseline: tuple[list[str], list[str]], yaml_folder: Path) -> None:
@@ -129,33 +130,3 @@ def test_editable_install_hook_and_uninstall(tmp_path, source):
     assert editable_only[1] == [*baseline[1], "_EditableFinder"], editable_only[1]
     check_installed(venv, editable_only, source / "zoo_hyperparams")  # the source tree's YAMLs: edits apply at once
     check_uninstalled(venv, baseline)
-
-
-def median_startup_ms(pythons: list[str], runs: int) -> list[float]:
-    """Median wall time of ``python -c pass`` for each interpreter; runs interleaved in a shuffled order per round."""
-    times: list[list[float]] = [[] for _ in pythons]
-    order = list(range(len(pythons)))
-    rng = random.Random(0)
-    for _ in range(runs):
-        rng.shuffle(order)
-        for i in order:
-            start = time.perf_counter()
-            subprocess.run([pythons[i], "-c", "pass"], check=True)
-            times[i].append(1000 * (time.perf_counter() - start))
-    return [statistics.median(t) for t in times]
-
-
-def test_startup_time_with_hook_within_2ms(tmp_path, source):
-    plain, hooked = Venv(tmp_path / "plain"), Venv(tmp_path / "hooked")
-    hooked.install(source, editable=False)
-    assert (hooked.purelib / PTH_NAME).is_file()
-    # On a loaded 2-core machine one series of 30 can be off by more than the hook costs (about 1 ms measured):
-    # up to three series, each of 30 interleaved runs, and the hook passes if one of them shows the limit held.
-    differences = []
-    for _ in range(3):
-        without, with_hook = median_startup_ms([plain.python, hooked.python], runs=30)
-        differences.append(with_hook - without)
-        print(f"python -c pass, median of 30: {without:.2f} ms without, {with_hook:.2f} ms with the hook")
-        if differences[-1] < 2.0:
-            break
-    assert min(differences) < 2.0, f"the hook costs {[round(d, 2) for d in differences]} ms at start-up (limit 2 ms)"
