@@ -43,6 +43,10 @@ class Args:
     """Markdown result to write ('' to skip)"""
 
 
+def parse_args(argv: list[str] | None = None) -> Args:
+    return tyro.cli(Args, args=argv, description=__doc__)
+
+
 def median_startup_ms(pythons: list[str], runs: int, seed: int) -> list[float]:
     """Median wall time [ms] of ``python -c pass`` for each interpreter; runs interleaved, shuffled per round."""
     times: list[list[float]] = [[] for _ in pythons]
@@ -58,7 +62,7 @@ def median_startup_ms(pythons: list[str], runs: int, seed: int) -> list[float]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = tyro.cli(Args, args=argv, description=__doc__)
+    args = parse_args(argv)
     with tempfile.TemporaryDirectory() as folder:
         root = Path(folder)
         plain, hooked = Venv(root / "plain"), Venv(root / "hooked")
