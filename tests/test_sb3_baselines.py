@@ -11,7 +11,12 @@ from sb3_latent_safe.common.callbacks import EpisodeCostCallback
 from sb3_latent_safe.common.monitor import make_cost_vec_env
 from sb3_latent_safe.envs import SCENARIOS
 
-ENV_IDS = sorted(SCENARIOS)
+#: one highway, one urban and the light scenario run in the default suite, the others in the slow one (each run is
+#: mostly the env's start-up; the default suite stays under 10 minutes)
+DEFAULT_SUITE_IDS = ("SafeBEV-Highway-v0", "SafeBEV-Intersection-v0", "SafeBEV-LaneKeep-v0")
+ENV_IDS = [
+    env_id if env_id in DEFAULT_SUITE_IDS else pytest.param(env_id, marks=pytest.mark.slow) for env_id in sorted(SCENARIOS)
+]
 TINY_CNN = stock_tiny_cnn()
 
 

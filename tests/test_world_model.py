@@ -267,6 +267,7 @@ def held_out_losses(model: LatentWorldModel, batch: SequenceBatch) -> dict[str, 
     return {**{k: float(v) for k, v in terms.items()}, "recon_mse": metrics["recon_mse"]}
 
 
+@pytest.mark.slow  # a learning test (hundreds of world-model updates): the default suite stays under 10 min
 def test_training_on_recorded_episodes_lowers_the_losses(one_thread):
     th.manual_seed(0)
     env = SyntheticBEVEnv(size=32, max_steps=60)
@@ -313,6 +314,7 @@ def flash_rows(n_steps: int, seed: int, size: int = 32) -> dict[str, np.ndarray]
     )
 
 
+@pytest.mark.slow  # a learning test (hundreds of world-model updates): the default suite stays under 10 min
 def test_cost_head_fires_at_the_step_it_belongs_to(one_thread):
     """Guards the row convention end to end: rows -> buffer -> sample -> observe -> heads."""
     th.manual_seed(0)
@@ -351,6 +353,7 @@ def _safebev_registered() -> bool:
     return "SafeBEV-LaneKeep-v0" in gym.registry
 
 
+@pytest.mark.slow  # a learning test, as above
 @pytest.mark.skipif(not _safebev_registered(), reason="sb3_latent_safe.envs (SafeBEV) is not available")
 def test_training_on_recorded_safebev_episodes_lowers_the_losses(one_thread):
     from sb3_latent_safe.envs.scripted import RandomDriver
