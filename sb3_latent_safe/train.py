@@ -161,6 +161,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--eval-episodes", type=int, default=3, help="evaluation episodes, reset seeds --eval-seed onwards")
     parser.add_argument("--eval-seed", type=int, default=0, help="first reset seed of the evaluation")
     parser.add_argument("--log-dir", default="runs")
+    parser.add_argument(
+        "--threads", type=int, default=1,
+        help="torch intra-op threads (default 1: these small networks gain nothing from more on a 2-core machine, and "
+        "one thread gives the LaneKeep learning test's exact figures)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     env_id = args.env or QUICK_LANEKEEP.env_id
     if env_id not in SCENARIOS:
@@ -168,12 +173,17 @@ def main(argv: list[str] | None = None) -> None:
     timesteps = args.timesteps
     if timesteps is None:
         timesteps = QUICK_LANEKEEP.total_timesteps if args.algo == "latent_swppo" else MODEL_FREE_TIMESTEPS
-    for flag, value in (("--timesteps", timesteps), ("--eval-episodes", args.eval_episodes), ("--n-envs", args.n_envs)):
+    positive = {"--timesteps": timesteps, "--eval-episodes": args.eval_episodes}
+    positive.update({"--n-envs": args.n_envs, "--threads": args.threads})
+    for flag, value in positive.items():
         if value <= 0:
             parser.error(f"{flag} must be positive, got {value}")
 
+    import torch as th
+
     from sb3_latent_safe.common.callbacks import EpisodeCostCallback
 
+    th.set_num_threads(args.threads)
     run = os.path.join(args.log_dir, f"{args.algo}_{env_id}_seed{args.seed}")
     model = build_model(args.algo, env_id, args.seed, args.n_envs, run)
     start = time.perf_counter()
