@@ -236,6 +236,7 @@ def run_summary(row: str, seed: int, args: Args) -> dict[str, Any] | None:
         summary["eval_return"] = float(np.mean([e["episode_return"] for e in episodes]))
         summary["eval_ds"] = float(np.mean([e["driving_score"] for e in episodes]))
         summary["eval_rc"] = float(np.mean([e["route_completion"] for e in episodes]))
+        summary["eval_cost"] = float(np.mean([e["cost"] for e in episodes]))
         summary["eval_completed"] = sum(e["termination_reason"] == "route_completed" for e in episodes)
         summary["eval_episodes"] = len(episodes)
     return summary
@@ -258,7 +259,7 @@ def report(args: Args) -> None:
         return " / ".join("-" if v is None or (isinstance(v, float) and np.isnan(v)) else format(v, fmt) for v in values)
 
     ref = {
-        name: (np.mean([e["episode_return"] for e in eps]), np.mean([e["driving_score"] for e in eps]))
+        name: tuple(np.mean([e[key] for e in eps]) for key in ("episode_return", "driving_score", "cost"))
         for name, eps in drivers.items()
     }
     lines = [
@@ -267,15 +268,18 @@ def report(args: Args) -> None:
         f"Made by `python benchmarks/ablation.py` (commands per row below). Base: the slow LaneKeep learning test's "
         f"settings, {args.total_env_steps} env steps per run; evaluation: the final model, deterministic, reset seeds "
         f"{args.eval_seeds}. Reference drivers on the same seeds: "
-        + ", ".join(f"{name} return {r:.1f}, DS {ds:.1f}" for name, (r, ds) in ref.items())
+        + ", ".join(f"{name} return {r:.1f}, DS {ds:.1f}, EpCost {c:.1f}" for name, (r, ds, c) in ref.items())
         + ". Cells list the training seeds in order (seed 0 / 1 / 2). Collapsed: final training return < "
         f"{COLLAPSE_FRACTION} x the best trailing {COLLAPSE_WINDOW}-step window. Actor steps per env step: "
         "s1.6 = 4 minibatches of each imagination after every world-model update, s0.4 = one minibatch of fresh "
-        "imagination after every world-model update, s0.1 = one every 4.",
+        "imagination after every world-model update, s0.1 = one every 4. Eval EpCost: the mean cost of an evaluation "
+        "episode, which DS does not see. LaneKeep has no traffic: a cost of 1 is mostly the step that leaves the "
+        "road; tens are steps driven above the speed limit + 0.5 m/s (`traffic_violation`: every cost step of the "
+        "README main job's seed-0 model, EpCost 62.7, mean speed 13.1 m/s against the 12 m/s limit).",
         "",
         "| row | seeds | final train return | collapsed | eval return | eval DS | eval RC % | routes completed | "
-        "entropy (end) | at a bound (end) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "eval EpCost | entropy (end) | at a bound (end) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         group = [s for s in summaries if s["row"] == row]
@@ -287,6 +291,7 @@ def report(args: Args) -> None:
             f"{' / '.join('yes' if s['collapsed'] else 'no' if s['collapsed'] is not None else '-' for s in group)} | "
             f"{cell([s.get('eval_return') for s in group])} | {cell([s.get('eval_ds') for s in group])} | "
             f"{cell([s.get('eval_rc') for s in group])} | {' / '.join(completed)} | "
+            f"{cell([s.get('eval_cost') for s in group])} | "
             f"{cell([s.get('end_entropy') for s in group], '.2f')} | {cell([s.get('end_at_bound') for s in group], '.3f')} |"
         )
     lines += ["", "Commands (per run, every session that trained it):", ""]
