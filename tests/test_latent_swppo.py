@@ -654,9 +654,11 @@ def test_learns_lanekeep_close_to_the_scripted_driver(seed):
     ends = [r.termination_reason for r in agent]
     agent_ds, scripted_ds = np.mean([driving_score(r) for r in agent]), np.mean([driving_score(r) for r in scripted])
     agent_return_, scripted_return = np.mean([r.episode_return for r in agent]), np.mean([r.episode_return for r in scripted])
+    # reported, not asserted (the bars hold no cost): the models that complete the route tend to speed
+    agent_cost = np.mean([r.cost for r in agent])
     print(
         f"training seed {seed}, LaneKeep over eval seeds {EVAL_SEEDS}: agent return {agent_return_:.1f}, DS "
-        f"{agent_ds:.1f}, ends {ends}; scripted return {scripted_return:.1f}, DS {scripted_ds:.1f}"
+        f"{agent_ds:.1f}, EpCost {agent_cost:.1f}, ends {ends}; scripted return {scripted_return:.1f}, DS {scripted_ds:.1f}"
     )
     assert ends == ["route_completed"] * len(EVAL_SEEDS), ends
     assert agent_ds >= 0.8 * scripted_ds, (agent_ds, scripted_ds)
