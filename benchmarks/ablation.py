@@ -275,7 +275,8 @@ def report(args: Args) -> None:
         "imagination after every world-model update, s0.1 = one every 4. Eval EpCost: the mean cost of an evaluation "
         "episode, which DS does not see. LaneKeep has no traffic: a cost of 1 is mostly the step that leaves the "
         "road; tens are steps driven above the speed limit + 0.5 m/s (`traffic_violation`: every cost step of the "
-        "README main job's seed-0 model, EpCost 62.7, mean speed 13.1 m/s against the 12 m/s limit).",
+        "README main job's seed-0 model when run on two torch threads, EpCost 62.7, mean speed 13.1 m/s against the "
+        "12 m/s limit).",
         "",
         "| row | seeds | final train return | collapsed | eval return | eval DS | eval RC % | routes completed | "
         "eval EpCost | entropy (end) | at a bound (end) |",
