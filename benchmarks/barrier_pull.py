@@ -59,7 +59,6 @@ def ego(env: gym.Env):
 def drive(model: LatentSWPPO, env_id: str, steps: int, seed: int) -> dict[str, np.ndarray]:
     """Per step: latent features, the action taken, ego speed, the step's real cost (deterministic driving)."""
     env = gym.make(env_id)
-    policy = model.policy
     rows: dict[str, list] = {"features": [], "action": [], "speed": [], "cost": [], "components": []}
     obs, _ = env.reset(seed=seed)
     state, start, episode = None, np.ones(1, dtype=bool), 0
@@ -78,7 +77,6 @@ def drive(model: LatentSWPPO, env_id: str, steps: int, seed: int) -> dict[str, n
             obs, _ = env.reset(seed=seed + episode)
             start = np.ones(1, dtype=bool)
     env.close()
-    del policy
     return {key: np.array(value, dtype=np.float32) for key, value in rows.items()}
 
 

@@ -121,8 +121,6 @@ def record_episode(env, act, out: str, seed: int = 0, max_steps: int = 1000, fps
 def record(env_id: str, driver: str, out: str, seed: int = 0, max_steps: int = 1000, algo: str = "ppo",
            model: str | None = None, fps: int = 10, config: dict | None = None) -> dict:  # fmt: skip
     """Drive one episode and write the video to ``out`` (.gif or .mp4); return the episode's summary."""
-    if not out.endswith((".gif", ".mp4")):
-        raise ValueError(f"--out must end with .gif or .mp4, got {out!r}")
     env = make_safe_env(env_id, render_mode="rgb_array", **({"config": config} if config else {}))
     try:
         if driver == "scripted":
