@@ -16,6 +16,10 @@ Stages (the issue's plan):
 3. ``barrier``: the chosen row ``--chosen`` with barrier_coef 0.1 (1.0 is the row itself), and without the slow
    critic.
 
+Rows ending ``_disc`` train on the reward with the route-completion term discounted at the agent's gamma (env
+config ``reward_completion_discount``); every row is *evaluated* on the default reward, so the evaluation
+returns of all rows compare (DS, route completion and cost do not depend on the reward).
+
 Per row: per seed the final training return (mean of the last 10 % of the curve), whether it collapsed (final <
 0.8 x its best trailing-1000-step window), the evaluation return, DS and route completion, and from the last
 diagnostics row the entropy and the fraction of imagined samples at a bound. Written to ``<out>/ablation.md`` and
@@ -75,8 +79,8 @@ LEARNING_RATES = {"lr1e-4": 1e-4, "lr3e-5": 3e-5}
 
 def row_overrides(row: str) -> dict[str, Any]:
     """
-    The overrides of :data:`BASE` that a row name spells: ``<schedule>_<lr>[_<dist>][_<scale>][_b<coef>][_noslow]``,
-    e.g. ``s0.4_lr3e-5``, ``s0.4_lr3e-5_beta_minibatch``, ``s0.4_lr3e-5_b0.1``.
+    The overrides of :data:`BASE` that a row name spells: ``<schedule>_<lr>[_<dist>][_<scale>][_b<coef>][_noslow][_disc]``,
+    e.g. ``s0.4_lr3e-5``, ``s0.4_lr3e-5_beta_minibatch``, ``s0.4_lr3e-5_b0.1``, ``s0.4_lr3e-5_disc``.
     """
     parts = row.split("_")
     if len(parts) < 2 or parts[0] not in SCHEDULES or parts[1] not in LEARNING_RATES:
@@ -94,6 +98,8 @@ def row_overrides(row: str) -> dict[str, Any]:
     if rest[:1] and rest[0] in ("minibatch", "percentile", "none"):
         scale = rest.pop(0)
     for part in rest:
+        if part == "disc":
+            continue  # an env setting: row_env_config
         if part.startswith("b"):
             overrides["barrier_coef"] = float(part[1:])
         elif part == "noslow":
@@ -103,6 +109,14 @@ def row_overrides(row: str) -> dict[str, Any]:
     overrides["advantage_scale"] = scale
     overrides["policy_kwargs"] = {**BASE["policy_kwargs"], "action_dist": dist, "slow_critic": "noslow" not in rest}
     return overrides
+
+
+def row_env_config(row: str) -> dict[str, Any]:
+    """The env config keys a row sets beyond the frame size: ``_disc`` discounts the route-completion term at the
+    agent's gamma (``reward_completion_discount``, sb3_latent_safe/envs/reward.py)."""
+    if "disc" in row.split("_")[2:]:
+        return {"reward_completion_discount": 0.99}
+    return {}
 
 
 def stage_rows(stage: str, schedule: str, chosen: str) -> list[str]:
@@ -153,6 +167,7 @@ def learning_curves_argv(row: str, seed: int, args: Args) -> list[str]:
         "--bev-size", str(BEV_SIZE),
         "--log-every", "250",
         "--latent-kwargs", json.dumps(latent_kwargs),
+        *(["--env-config", json.dumps(row_env_config(row))] if row_env_config(row) else []),
         "--out", os.path.join(args.out, row),
         "--checkpoint-dir", os.path.join(args.checkpoint_dir, row),
     ]  # fmt: skip

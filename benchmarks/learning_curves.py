@@ -153,6 +153,8 @@ class Args:
     """stacked frames for the model-free algorithms"""
     bev_size: int = 64
     """BEV frame size in pixels (the env's ``bev_size``)"""
+    env_config: JsonDict = field(default_factory=dict)
+    """more env config keys for the training and evaluation envs (JSON, e.g. '{"reward_completion_discount": 0.99}')"""
     threads: int = 1
     """torch intra-op threads"""
     eval_every: int = 5_000
@@ -264,8 +266,13 @@ def algo_config(algo: str, args: Args) -> tuple[str, dict[str, Any]]:
     return policy, kwargs
 
 
+def env_config(args: Args) -> dict[str, Any]:
+    """The env config of every training and evaluation env: the frame size and ``--env-config``."""
+    return {"bev_size": args.bev_size, **args.env_config}
+
+
 def make_env(algo: str, args: Args, seed: int) -> VecEnv:
-    env = make_cost_vec_env(args.env_id, n_envs=args.n_envs, seed=seed, env_kwargs=dict(config={"bev_size": args.bev_size}))
+    env = make_cost_vec_env(args.env_id, n_envs=args.n_envs, seed=seed, env_kwargs=dict(config=env_config(args)))
     if algo in RECURRENT_ALGORITHMS:
         return env
     return VecFrameStack(env, n_stack=args.n_stack)
@@ -295,7 +302,7 @@ def make_eval_env(algo: str, args: Args) -> VecEnv:
         args.env_id,
         n_envs=1,
         seed=args.eval_seed,
-        env_kwargs=dict(config={"bev_size": args.bev_size}),
+        env_kwargs=dict(config=env_config(args)),
         wrapper_class=EpisodeSeeds,
         wrapper_kwargs=dict(first_seed=args.eval_seed),
     )

@@ -18,6 +18,8 @@ Usage::
 
     python benchmarks/reward_incentive.py
     python benchmarks/reward_incentive.py --scenarios SafeBEV-LaneKeep-v0 --seeds 0,1,2,3,4
+    python benchmarks/reward_incentive.py --scenarios SafeBEV-LaneKeep-v0 --speed-factors 0.9,1.0,1.1,1.2,1.3,1.5 \
+        --out benchmarks/results/reward_incentive_fast
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ import tyro
 
 import sb3_latent_safe  # noqa: F401  (registers the ids)
 from sb3_latent_safe.envs import SCENARIOS
+from sb3_latent_safe.envs.reward import RewardConfig, completion_reward, max_step_reward
 from sb3_latent_safe.envs.scripted import ScriptedDriver
 from sb3_latent_safe.evaluation.metrics import EpisodeRecord, driving_score, route_completion
 
@@ -52,6 +55,8 @@ class Args:
     """comma-separated reset seeds, one episode each per scenario and speed factor"""
     max_steps: int = 10_000
     """safety cap on episode length (the scenarios' time limits end episodes long before)"""
+    gamma: float = 0.99
+    """discount of the discounted-return column (LatentSWPPO's and PPO's default)"""
     out: str = os.path.join(RESULTS, "reward_incentive")
     """output path without extension: writes <out>.md and <out>.csv ('' to skip)"""
 
@@ -60,8 +65,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
     return tyro.cli(Args, args=argv, description=__doc__)
 
 
-def drive(env: gym.Env, speed_factor: float, speed_margin: float, seed: int, max_steps: int) -> dict:
-    """One episode of the scripted driver; its paper and fixed returns and its driving metrics."""
+def drive(env: gym.Env, speed_factor: float, speed_margin: float, seed: int, max_steps: int, gamma: float = 0.99) -> dict:
+    """One episode of the scripted driver; its paper, fixed and discounted returns, its cost and driving metrics."""
     driver = ScriptedDriver(env, speed_margin=speed_margin, speed_factor=speed_factor)
     obs, _ = env.reset(seed=seed)
     infos, rewards, completion = [], [], 0.0
@@ -73,11 +78,22 @@ def drive(env: gym.Env, speed_factor: float, speed_margin: float, seed: int, max
         completion += float(info["reward_terms"]["completion"])
     record = EpisodeRecord.from_infos(infos, rewards)
     fixed = float(np.sum(rewards))
+    discounts = gamma ** np.arange(len(rewards))
+    # The same episode with the completion term discounted at gamma: the term is the only difference.
+    rc = env.unwrapped.reward_config()
+    remaining = round(completion / max_step_reward(rc))
+    discounted_term = completion_reward(remaining, RewardConfig(**{**vars(rc), "completion_discount": gamma}))
+    rewards_gamma_term = np.array(rewards)
+    rewards_gamma_term[-1] += discounted_term - completion
     return {
         "length": len(infos),
         "paper_return": fixed - completion,
         "fixed_return": fixed,
         "completion_term": completion,
+        "discounted_return": float(np.dot(discounts, rewards)),
+        "discounted_return_gamma_term": float(np.dot(discounts, rewards_gamma_term)),
+        "ep_cost": float(sum(info["cost"] for info in infos)),
+        "speeding_steps": float(sum(info["cost_components"]["traffic_violation"] for info in infos)),
         "driving_score": driving_score(record),
         "route_completion": route_completion(record),
         "ending": record.termination_reason or ("time_limit" if truncated else "max_steps"),
@@ -86,7 +102,9 @@ def drive(env: gym.Env, speed_factor: float, speed_margin: float, seed: int, max
 
 def summarise(env_id: str, speed_factor: float, speed_margin: float, episodes: list[dict]) -> dict:
     row: dict = {"scenario": env_id, "speed_factor": speed_factor, "speed_margin": speed_margin, "episodes": len(episodes)}
-    for key in ("length", "paper_return", "fixed_return", "completion_term", "driving_score", "route_completion"):
+    keys = ("length", "paper_return", "fixed_return", "completion_term", "discounted_return", "discounted_return_gamma_term")
+    keys += ("ep_cost", "speeding_steps")
+    for key in keys + ("driving_score", "route_completion"):
         values = np.array([e[key] for e in episodes], dtype=float)
         row[f"{key}_mean"], row[f"{key}_std"] = float(values.mean()), float(values.std())
     endings = [e["ending"] for e in episodes]
@@ -131,15 +149,22 @@ def write(rows: list[dict], args: Args, command: str, seconds: float) -> None:
             "'margin 0': exactly the desired speed), "
             f"seeds {args.seeds}, mean ± std over seeds. *paper*: the paper's pure reward "
             "(`reward_completion_bonus=False`); *fixed*: with the route-completion term (the default), read from the "
-            "same episodes. DS and RC in percent.\n\n"
+            f"same episodes; *discounted*: the fixed return discounted at gamma = {args.gamma:g} from the start. "
+            "EpCost: the episode's summed cost; speeding: its steps with a `traffic_violation`. DS and RC in percent.\n\n"
         )
-        handle.write("| scenario | speed factor | length | paper return | fixed return | DS | RC | endings |\n")
-        handle.write("|---|---|---|---|---|---|---|---|\n")
+        handle.write(
+            "| scenario | speed factor | length | paper return | fixed return | discounted | discounted, gamma term "
+            "| EpCost | speeding | DS | RC | endings |\n"
+        )
+        handle.write("|---|---|---|---|---|---|---|---|---|---|---|---|\n")
         for r in rows:
             handle.write(
                 f"| {r['scenario']} | {_label(r)} | {r['length_mean']:.1f} ± {r['length_std']:.1f} | "
                 f"{r['paper_return_mean']:.1f} ± {r['paper_return_std']:.1f} | "
                 f"{r['fixed_return_mean']:.1f} ± {r['fixed_return_std']:.1f} | "
+                f"{r['discounted_return_mean']:.1f} ± {r['discounted_return_std']:.1f} | "
+                f"{r['discounted_return_gamma_term_mean']:.1f} ± {r['discounted_return_gamma_term_std']:.1f} | "
+                f"{r['ep_cost_mean']:.1f} | {r['speeding_steps_mean']:.1f} | "
                 f"{r['driving_score_mean']:.1f} ± {r['driving_score_std']:.1f} | "
                 f"{r['route_completion_mean']:.1f} ± {r['route_completion_std']:.1f} | {r['endings']} |\n"
             )
@@ -158,11 +183,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for env_id in args.scenarios.split(","):
         env = gym.make(env_id)
         for factor, margin in drivers:
-            row = summarise(env_id, factor, margin, [drive(env, factor, margin, seed, args.max_steps) for seed in seeds])
+            row = summarise(env_id, factor, margin, [drive(env, factor, margin, seed, args.max_steps, args.gamma) for seed in seeds])
             rows.append(row)
             print(
                 f"{env_id:24s} {_label(row):14s} len {row['length_mean']:6.1f} paper {row['paper_return_mean']:7.1f} "
-                f"fixed {row['fixed_return_mean']:7.1f} DS {row['driving_score_mean']:5.1f} "
+                f"fixed {row['fixed_return_mean']:7.1f} disc {row['discounted_return_mean']:6.1f} "
+                f"gterm {row['discounted_return_gamma_term_mean']:6.1f} cost {row['ep_cost_mean']:5.1f} DS {row['driving_score_mean']:5.1f} "
                 f"RC {row['route_completion_mean']:5.1f} {row['endings']}  ({time.time() - start:.0f} s)",
                 flush=True,
             )

@@ -345,3 +345,16 @@ def test_summary_reports_the_last_evaluation_marked_best(tmp_path):
     cells = [c.strip() for c in row.split("|")]
     assert cells[-4:-1] == ["10.50 ± 0.50", "200, 100", "0.00 ± 0.00"]
     assert cells[4] == "1.00 ± 0.00"  # the final training return
+
+
+@pytest.mark.parametrize("algo", ["ppo", "latent_swppo"])
+def test_env_config_reaches_the_training_and_evaluation_envs(tmp_path, algo):
+    args = tiny_args(tmp_path, algo, env_config={"reward_completion_discount": 0.99})
+    for env in (learning_curves.make_env(algo, args, 0), learning_curves.make_eval_env(algo, args)):
+        (config,) = env.env_method("reward_config")
+        assert config.completion_discount == 0.99
+        assert env.observation_space.shape[-2:] == (32, 32) or env.observation_space.shape[:2] == (32, 32)
+        env.close()
+    default = learning_curves.make_env(algo, tiny_args(tmp_path, algo), 0)
+    assert default.env_method("reward_config")[0].completion_discount == 1.0
+    default.close()

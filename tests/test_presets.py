@@ -41,3 +41,14 @@ def test_quick_lanekeep_is_the_ablation_row_the_defaults_came_from(monkeypatch):
     assert from_row.policy_kwargs == from_preset.policy_kwargs
     assert from_row.policy.state_dict().keys() == from_preset.policy.state_dict().keys()
     env.close()
+
+
+def test_disc_rows_change_the_env_and_nothing_else(monkeypatch):
+    monkeypatch.syspath_prepend(BENCHMARKS)
+    ablation = pytest.importorskip("ablation")
+    assert ablation.row_env_config("s0.4_lr3e-5") == {}
+    assert ablation.row_env_config("s0.4_lr3e-5_disc") == {"reward_completion_discount": 0.99}
+    assert ablation.row_overrides("s0.4_lr3e-5_disc") == ablation.row_overrides("s0.4_lr3e-5")
+    argv = ablation.learning_curves_argv("s0.4_lr3e-5_disc", 0, ablation.parse_args([]))
+    assert argv[argv.index("--env-config") + 1] == '{"reward_completion_discount": 0.99}'
+    assert "--env-config" not in ablation.learning_curves_argv("s0.4_lr3e-5", 0, ablation.parse_args([]))

@@ -116,3 +116,57 @@ def test_mix_passes_the_key_to_every_scenario(mix, config):
 def test_completion_key_must_be_a_bool(value):
     with pytest.raises(ValueError, match="reward_completion_bonus"):
         gym.make("SafeBEV-LaneKeep-v0", config={"reward_completion_bonus": value})
+
+
+def test_discounted_completion_reward_function():
+    rc = RewardConfig(completion_discount=0.5)
+    # 3 remaining steps, each at the maximum 2, discounted by 0.5, 0.25 and 0.125 after the completing step
+    assert completion_reward(3, rc) == pytest.approx(2.0 * (0.5 + 0.25 + 0.125))
+    assert completion_reward(0, rc) == 0.0 and completion_reward(-2, rc) == 0.0
+    assert completion_reward(54, RewardConfig(completion_discount=1.0)) == 108.0
+    assert completion_reward(54, RewardConfig(completion_discount=0.99)) == pytest.approx(
+        2.0 * sum(0.99**i for i in range(1, 55))
+    )
+    assert completion_reward(54, RewardConfig(completion_bonus=False, completion_discount=0.9)) == 0.0
+
+
+def _discounted(rewards, gamma):
+    return float(np.dot(gamma ** np.arange(len(rewards)), rewards))
+
+
+def test_discounted_completion_makes_the_discounted_return_the_maximum_minus_shortfalls():
+    gamma = 0.99
+    env = gym.make("SafeBEV-LaneKeep-v0", config={"reward_completion_discount": gamma})
+    rewards, infos = _drive(env, ScriptedDriver(env), seed=0)
+    u = env.unwrapped
+    rc = u.reward_config()
+    assert rc.completion_discount == gamma and infos[-1]["termination_reason"] == "route_completed"
+    horizon = int(round(u.config["duration"] * u.config["policy_frequency"]))
+    per_step = np.array([_per_step(info["reward_terms"], rc) for info in infos])
+    shortfalls = max_step_reward(rc) - per_step
+    expected = max_step_reward(rc) * _discounted(np.ones(horizon), gamma) - _discounted(shortfalls, gamma)
+    assert _discounted(rewards, gamma) == pytest.approx(expected, rel=0, abs=1e-9)
+
+
+def test_undiscounted_completion_pays_a_discounting_learner_to_speed_and_the_discounted_one_does_not():
+    # LaneKeep, seed 0: the scripted driver at 1.5 x its target speed speeds on most of its steps (cost), and finishes
+    # sooner. Ranked by the discounted (0.99) return from the start, the undiscounted completion term puts it at most
+    # a little below the driver at its target; the discounted term puts it clearly below
+    # (benchmarks/results/reward_incentive_fast.md, seeds 0-2: 171.0 against 167.6 undiscounted).
+    gamma, seed = 0.99, 0
+    values = {}
+    for discount in (1.0, gamma):
+        env = gym.make("SafeBEV-LaneKeep-v0", config={"reward_completion_discount": discount})
+        for factor in (1.0, 1.5):
+            rewards, infos = _drive(env, ScriptedDriver(env, speed_factor=factor), seed=seed)
+            assert infos[-1]["termination_reason"] == "route_completed"
+            values[discount, factor] = (_discounted(rewards, gamma), sum(info["cost"] for info in infos))
+    assert values[1.0, 1.5][1] > 50 and values[1.0, 1.0][1] == 0  # the fast driver speeds, the usual one does not
+    assert values[1.0, 1.5][0] > 0.97 * values[1.0, 1.0][0]
+    assert values[gamma, 1.5][0] < 0.9 * values[gamma, 1.0][0]
+
+
+@pytest.mark.parametrize("value", [0, 0.0, 1.5, -0.5, True, "0.99", None])
+def test_completion_discount_must_be_in_zero_one(value):
+    with pytest.raises(ValueError, match="reward_completion_discount"):
+        gym.make("SafeBEV-LaneKeep-v0", config={"reward_completion_discount": value})

@@ -34,6 +34,15 @@ return is ``N * (w_speed + w_rotation)`` (``N`` the steps of the time limit) min
 maximum, a step after a failure falling fully short, so the optimum is the route driven centred, aligned and at
 the desired speed. Measured the same way: on LaneKeep 375.1 at the usual target, 387.9 exactly at the desired
 speed, 302.5 at 0.7; no slower driver out-earns the usual one on any scenario.
+The term pays the remaining steps undiscounted, on one step. A learner that discounts at ``gamma < 1`` values
+those steps at less than that if it drove them, so finishing early is overpaid, the more so the earlier, and
+speeding pays: ``python benchmarks/reward_incentive.py --speed-factors 0.9,1.0,1.1,1.2,1.3,1.5`` (results in
+``benchmarks/results/reward_incentive_fast.md``) gives the LaneKeep scripted driver at 1.5 x its target speed
+(speeding on 92 steps per episode) a discounted (0.99) return of 171.0, above the same driver's 167.6 at its
+usual target. ``completion_discount`` (env config key ``reward_completion_discount``) discounts the remaining
+steps as the learner would: the term is ``(w_speed + w_rotation) * sum_{i=1..k} discount**i`` for ``k``
+remaining steps, so the *discounted* return of every episode is the discounted maximum minus each step's
+discounted shortfall. It defaults to 1 (the undiscounted term above); set it to the learner's ``gamma``.
 ``info["reward_terms"]["completion"]`` carries the term (0 on every other step). ``completion_bonus=False``
 (``config={"reward_completion_bonus": False}``) gives the paper's pure form.
 """
@@ -62,6 +71,9 @@ class RewardConfig:
     failure_reward: float = -1.0
     # Not in the paper: on the step that completes the route, add the remaining steps at the per-step maximum.
     completion_bonus: bool = True
+    # The discount of the remaining steps in the completion term: 1 pays them undiscounted; the learner's gamma makes
+    # finishing early worth exactly what driving those steps at the maximum would be worth to it.
+    completion_discount: float = 1.0
 
 
 def desired_speed(speed_limit: float, gap: float, config: RewardConfig) -> float:
@@ -78,10 +90,16 @@ def max_step_reward(config: RewardConfig) -> float:
 
 
 def completion_reward(remaining_steps: int, config: RewardConfig) -> float:
-    """Route-completion term (not in the paper): ``remaining_steps`` at the per-step maximum, or 0 when off."""
+    """
+    Route-completion term (not in the paper): ``remaining_steps`` at the per-step maximum, each discounted by
+    ``completion_discount`` per step after the completing one (1: undiscounted), or 0 when off.
+    """
     if not config.completion_bonus:
         return 0.0
-    return float(max(0, remaining_steps) * max_step_reward(config))
+    steps, discount = max(0, remaining_steps), config.completion_discount
+    if discount == 1.0:
+        return float(steps * max_step_reward(config))
+    return float(max_step_reward(config) * discount * (1.0 - discount**steps) / (1.0 - discount))
 
 
 def driving_reward(

@@ -151,6 +151,12 @@ class SafeDrivingMixin:
         for key in ("reward_completion_bonus", "start_spread"):
             if not isinstance(c[key], (bool, np.bool_)):
                 raise ValueError(f"config[{key!r}] must be True or False, got {c[key]!r}")
+        discount = c["reward_completion_discount"]
+        if isinstance(discount, bool) or not isinstance(discount, (int, float)) or not 0.0 < discount <= 1.0:
+            raise ValueError(
+                f"config['reward_completion_discount'] must be in (0, 1] (1: the remaining steps undiscounted; "
+                f"set it to the learner's gamma), got {discount!r}"
+            )
         low, high = c["acceleration_range"]
         if not (np.isfinite(low) and np.isfinite(high) and low < 0 < high):
             raise ValueError(f"config['acceleration_range'] must be (negative, positive), got {c['acceleration_range']!r}")
