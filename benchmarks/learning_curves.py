@@ -104,6 +104,11 @@ EVAL_COLUMNS = (
 #: the leading columns of ``<run>.diagnostics.csv``; the keys of ``model.train_diagnostics`` follow, sorted
 DIAGNOSTICS_COLUMNS = ("env_steps", "n_updates")
 #: the fraction of a curve (by env steps) whose mean is the "final" value
+#: issue 18's collapse check: a run collapsed if its final return < COLLAPSE_FRACTION x its best trailing window
+COLLAPSE_FRACTION = 0.8
+COLLAPSE_WINDOW = 1500
+#: where the summary reads each run's trailing return (issue 18: PPO's final reached by 10k env steps)
+EARLY_STEPS = 10_000
 FINAL_FRACTION = 0.1
 
 
@@ -906,6 +911,43 @@ def best_evaluation(rows: list[dict[str, str]]) -> tuple[float, int] | None:
     return (float(marked[-1]["ep_return_mean"]), int(marked[-1]["env_steps"])) if marked else None
 
 
+def stability(curve: dict[str, np.ndarray], window_steps: float = COLLAPSE_WINDOW, at_steps: float = EARLY_STEPS) -> dict:
+    """One run's collapse check (issue 18): its final return, its best trailing-``window_steps`` return and where,
+    whether the final is below ``COLLAPSE_FRACTION`` x that best, and the trailing return at ``at_steps``."""
+    final = final_value(curve, "ep_return_mean")
+    trailing = trailing_mean(curve, "ep_return_mean", window_steps)
+    if not np.any(~np.isnan(trailing)):
+        return dict(final=final, best=np.nan, best_at=np.nan, collapsed=None, early=np.nan)
+    i = int(np.nanargmax(trailing))
+    reached = np.flatnonzero(curve["env_steps"] <= at_steps)
+    early = float(trailing[reached[-1]]) if len(reached) and curve["env_steps"][-1] >= at_steps else np.nan
+    best = float(trailing[i])
+    return dict(
+        final=final, best=best, best_at=float(curve["env_steps"][i]), collapsed=bool(final < COLLAPSE_FRACTION * best),
+        early=early,
+    )
+
+
+def stability_lines(data: dict[str, dict[int, dict[str, np.ndarray]]]) -> list[str]:
+    """Markdown: per run, the collapse check of :func:`stability`; stock PPO's runs show the criterion's noise floor."""
+    lines = [
+        f"Per run: final return; best trailing-{COLLAPSE_WINDOW}-step return and where; collapsed = final < "
+        f"{COLLAPSE_FRACTION} x that best; trailing-{COLLAPSE_WINDOW} return at {EARLY_STEPS} env steps "
+        "(- if the run has not got there):",
+        "",
+        f"| run | final | best trailing-{COLLAPSE_WINDOW} (at env steps) | collapsed | trailing at {EARLY_STEPS} |",
+        "|---|---|---|---|---|",
+    ]
+    for algo, by_seed in data.items():
+        for seed, curve in by_seed.items():
+            s = stability(curve)
+            collapsed = "-" if s["collapsed"] is None else "yes" if s["collapsed"] else "no"
+            best = "-" if np.isnan(s["best"]) else f"{s['best']:.1f} ({s['best_at']:.0f})"
+            early = "-" if np.isnan(s["early"]) else f"{s['early']:.1f}"
+            lines.append(f"| {algo} seed {seed} | {s['final']:.1f} | {best} | {collapsed} | {early} |")
+    return lines
+
+
 def summary(folder: str, env_id: str) -> str:
     """Markdown: per algorithm, final return / EpCost / CostRate (mean ± std over seeds), steps, wall time, steps/s,
     and the best and last evaluation returns."""
@@ -962,6 +1004,7 @@ def summary(folder: str, env_id: str) -> str:
                 f"| {algo} | {f'{steps:.0f}' if reached else 'not reached'} | "
                 f"{f'{ppo_steps / steps:.2f}' if reached and not np.isnan(ppo_steps) else '-'} |"
             )
+    lines += ["", *stability_lines(data)]
     lines += ["", "Commands (per run, every session that trained it):", ""]
     for path in commands:
         with open(path) as file:

@@ -183,12 +183,14 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for env_id in args.scenarios.split(","):
         env = gym.make(env_id)
         for factor, margin in drivers:
-            row = summarise(env_id, factor, margin, [drive(env, factor, margin, seed, args.max_steps, args.gamma) for seed in seeds])
+            episodes = [drive(env, factor, margin, seed, args.max_steps, args.gamma) for seed in seeds]
+            row = summarise(env_id, factor, margin, episodes)
             rows.append(row)
             print(
                 f"{env_id:24s} {_label(row):14s} len {row['length_mean']:6.1f} paper {row['paper_return_mean']:7.1f} "
                 f"fixed {row['fixed_return_mean']:7.1f} disc {row['discounted_return_mean']:6.1f} "
-                f"gterm {row['discounted_return_gamma_term_mean']:6.1f} cost {row['ep_cost_mean']:5.1f} DS {row['driving_score_mean']:5.1f} "
+                f"gterm {row['discounted_return_gamma_term_mean']:6.1f} cost {row['ep_cost_mean']:5.1f} "
+                f"DS {row['driving_score_mean']:5.1f} "
                 f"RC {row['route_completion_mean']:5.1f} {row['endings']}  ({time.time() - start:.0f} s)",
                 flush=True,
             )

@@ -56,6 +56,22 @@ def test_steps_to_reach_skips_rows_where_no_episode_ended():
     assert learning_curves.steps_to_reach(by_seed, 10.0, window_steps=0) == 1000
 
 
+def test_stability_flags_a_final_below_the_fraction_of_the_best_trailing_window():
+    steps = list(range(500, 30500, 500))  # 60 rows to 30k
+    rising_then_falling = [10.0] * 20 + [100.0] * 30 + [50.0] * 10  # final (last 3000 steps: 6 rows) = 50
+    s = learning_curves.stability(_curve(steps, rising_then_falling), window_steps=1500, at_steps=10_000)
+    assert s["final"] == pytest.approx(50.0) and s["best"] == pytest.approx(100.0) and s["collapsed"] is True
+    # a window of 1500 steps holds the rows at >= step - 1500 (4 rows here): first wholly at 100 at 10.5k-12k
+    assert s["best_at"] == 12_000
+    assert s["early"] == pytest.approx(10.0)  # rows 8.5k-10k
+    held = [10.0] * 20 + [100.0] * 30 + [85.0] * 10
+    assert learning_curves.stability(_curve(steps, held), window_steps=1500)["collapsed"] is False
+    short = learning_curves.stability(_curve(steps[:10], [1.0] * 10), window_steps=1500, at_steps=10_000)
+    assert np.isnan(short["early"])  # the run has not reached 10k yet
+    empty = learning_curves.stability(_curve(steps[:3], [np.nan] * 3))
+    assert empty["collapsed"] is None
+
+
 # ----- evaluation (best model) and per-update diagnostics, on tiny runs ------------------------------------------
 
 TINY_LATENT = tiny_latent()
