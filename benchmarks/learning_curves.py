@@ -87,6 +87,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecFrameStack
 import sb3_latent_safe  # noqa: F401  (registers the ids)
 from sb3_latent_safe.algorithms import ALGORITHMS, RECURRENT_ALGORITHMS
 from sb3_latent_safe.common.monitor import make_cost_vec_env, step_cost
+from sb3_latent_safe.latent_swppo.presets import TRAINMIX_BENCHMARK
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results")
@@ -168,36 +169,9 @@ class Args:
     """episodes per evaluation"""
     eval_seed: int = 1_000_000_000
     """episode k of every evaluation resets with seed eval_seed + k (held out: far from every training reset seed)"""
-    latent_kwargs: JsonDict = field(
-        default_factory=lambda: dict(
-            n_steps=100,
-            collect_interval=20,
-            sequence_batch_size=16,
-            chunk_length=16,
-            imagination_horizon=15,
-            batch_size=3840,  # every imagined step (B * L * H) in one minibatch: the ablation's schedule
-            n_epochs=1,
-            learning_rate=3e-5,
-            ent_coef=0.0,
-            seed_steps=1000,
-            seed_episodes=0,
-            buffer_size=50_000,
-            world_model_kwargs=dict(
-                encoder_channels=(16, 32, 64, 128),
-                kernel_size=3,
-                belief_size=64,
-                state_size=16,
-                rssm_hidden_size=64,
-                head_hidden_size=64,
-                head_layers=2,
-                learning_rate=1e-3,
-                cost_pos_weight=10.0,
-            ),
-            policy_kwargs=dict(net_arch=[64, 64]),
-            barrier_kwargs=dict(net_arch=[64, 64]),
-        )
-    )
-    """keyword arguments of LatentSWPPO and LatentPPO (a CPU-sized configuration; JSON, merged into it)"""
+    latent_kwargs: JsonDict = field(default_factory=TRAINMIX_BENCHMARK.kwargs)
+    """keyword arguments of LatentSWPPO and LatentPPO (JSON, merged into the CPU-sized preset TRAINMIX_BENCHMARK of
+    sb3_latent_safe.latent_swppo.presets)"""
     on_policy_kwargs: JsonDict = field(default_factory=lambda: dict(n_steps=256, batch_size=64, n_epochs=4))
     """keyword arguments of stock PPO and every model-free PPO subclass (SWPPO, PPOLagrangian, RoachPPO; JSON, merged into
     them)"""

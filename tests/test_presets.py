@@ -8,7 +8,7 @@ import pytest
 
 import sb3_latent_safe  # noqa: F401  (registers the ids)
 from sb3_latent_safe import LatentSWPPO
-from sb3_latent_safe.latent_swppo.presets import PRESETS, QUICK_LANEKEEP
+from sb3_latent_safe.latent_swppo.presets import PRESETS, QUICK_LANEKEEP, TRAINMIX_BENCHMARK
 
 BENCHMARKS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
 
@@ -52,3 +52,17 @@ def test_disc_rows_change_the_env_and_nothing_else(monkeypatch):
     argv = ablation.learning_curves_argv("s0.4_lr3e-5_disc", 0, ablation.parse_args([]))
     assert argv[argv.index("--env-config") + 1] == '{"reward_completion_discount": 0.99}'
     assert "--env-config" not in ablation.learning_curves_argv("s0.4_lr3e-5", 0, ablation.parse_args([]))
+
+
+def test_trainmix_benchmark_preset_builds_the_benchmark_model(monkeypatch):
+    monkeypatch.syspath_prepend(BENCHMARKS)
+    monkeypatch.setattr(sys, "argv", ["learning_curves.py"])
+    learning_curves = pytest.importorskip("learning_curves")
+    assert learning_curves.parse_args([]).latent_kwargs == TRAINMIX_BENCHMARK.kwargs()
+    env = gym.make(TRAINMIX_BENCHMARK.env_id, **TRAINMIX_BENCHMARK.env_kwargs())
+    model = LatentSWPPO("BEVPolicy", env, device="cpu", **TRAINMIX_BENCHMARK.kwargs())
+    assert env.observation_space.shape == (64, 64, 3)
+    assert tuple(model.policy.world_model.config.encoder_channels) == (16, 32, 64, 128)
+    assert model.policy.world_model.config.cost_pos_weight == 10.0
+    assert model.batch_size == 3840 and model.n_epochs == 1 and model.learning_rate == 3e-5
+    env.close()

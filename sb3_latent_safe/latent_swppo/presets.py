@@ -6,6 +6,11 @@ same configuration and a change lands in all of them at once.
 model, the ablation's chosen update schedule: one minibatch of fresh imagination per world-model update at
 learning rate 3e-5; ``benchmarks/results/ablation/ablation.md``, row ``s0.4_lr3e-5``). The action distribution,
 advantage scale and slow critic are LatentSWPPO's defaults, which the same ablation chose.
+
+``TRAINMIX_BENCHMARK`` is the configuration of the TrainMix learning curves (``benchmarks/learning_curves.py``'s
+default ``--latent-kwargs``, for LatentSWPPO and LatentPPO alike; results in
+``benchmarks/results/learning_curves_30k/``): 64 px frames, a four-layer encoder, the same update schedule, and a
+cost head weighted towards the rare unsafe steps (``cost_pos_weight`` 10).
 """
 
 from __future__ import annotations
@@ -70,4 +75,37 @@ QUICK_LANEKEEP = Preset(
     ),
 )
 
-PRESETS: dict[str, Preset] = {"quick-lanekeep": QUICK_LANEKEEP}
+TRAINMIX_BENCHMARK = Preset(
+    env_id="SafeBEV-TrainMix-v0",
+    env_config={"bev_size": 64},
+    total_timesteps=30_000,
+    algo_kwargs=dict(
+        n_steps=100,
+        collect_interval=20,
+        sequence_batch_size=16,
+        chunk_length=16,
+        imagination_horizon=15,
+        batch_size=3840,  # every imagined step (B * L * H) in one minibatch: the ablation's schedule
+        n_epochs=1,
+        learning_rate=3e-5,
+        ent_coef=0.0,
+        seed_steps=1000,
+        seed_episodes=0,
+        buffer_size=50_000,
+        world_model_kwargs=dict(
+            encoder_channels=(16, 32, 64, 128),
+            kernel_size=3,
+            belief_size=64,
+            state_size=16,
+            rssm_hidden_size=64,
+            head_hidden_size=64,
+            head_layers=2,
+            learning_rate=1e-3,
+            cost_pos_weight=10.0,
+        ),
+        policy_kwargs=dict(net_arch=[64, 64]),
+        barrier_kwargs=dict(net_arch=[64, 64]),
+    ),
+)
+
+PRESETS: dict[str, Preset] = {"quick-lanekeep": QUICK_LANEKEEP, "trainmix-benchmark": TRAINMIX_BENCHMARK}
