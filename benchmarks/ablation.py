@@ -79,8 +79,10 @@ LEARNING_RATES = {"lr1e-4": 1e-4, "lr3e-5": 3e-5}
 
 def row_overrides(row: str) -> dict[str, Any]:
     """
-    The overrides of :data:`BASE` that a row name spells: ``<schedule>_<lr>[_<dist>][_<scale>][_b<coef>][_noslow][_disc]``,
-    e.g. ``s0.4_lr3e-5``, ``s0.4_lr3e-5_beta_minibatch``, ``s0.4_lr3e-5_b0.1``, ``s0.4_lr3e-5_disc``.
+    The overrides of :data:`BASE` that a row name spells:
+    ``<schedule>_<lr>[_<dist>][_<scale>][_b<coef>][_noslow][_disc][_cpw<weight>]``, e.g. ``s0.4_lr3e-5``,
+    ``s0.4_lr3e-5_beta_minibatch``, ``s0.4_lr3e-5_b0.1``, ``s0.4_lr3e-5_disc_cpw10`` (``cpw``: the cost head's
+    ``cost_pos_weight``).
     """
     parts = row.split("_")
     if len(parts) < 2 or parts[0] not in SCHEDULES or parts[1] not in LEARNING_RATES:
@@ -100,7 +102,9 @@ def row_overrides(row: str) -> dict[str, Any]:
     for part in rest:
         if part == "disc":
             continue  # an env setting: row_env_config
-        if part.startswith("b"):
+        if part.startswith("cpw"):
+            overrides["world_model_kwargs"] = {**BASE["world_model_kwargs"], "cost_pos_weight": float(part[3:])}
+        elif part.startswith("b"):
             overrides["barrier_coef"] = float(part[1:])
         elif part == "noslow":
             overrides["slow_critic_rate"] = None

@@ -8,6 +8,9 @@ the policy's location (gradient descent moves the action against it). Beside the
 ``P(cost | z)`` relate to the ego's speed and to the real cost of the step.
 
     python benchmarks/barrier_pull.py --model benchmarks/checkpoints_30k/latent_swppo_SafeBEV-TrainMix-v0_seed0/model.zip
+    python benchmarks/barrier_pull.py \
+        --model benchmarks/checkpoints_ablation/s0.4_lr3e-5/latent_swppo_SafeBEV-LaneKeep-v0_seed4/model.zip \
+        --env-id SafeBEV-LaneKeep-v0 --bev-size 32 --seed 0
 """
 
 from __future__ import annotations
@@ -40,6 +43,8 @@ class Args:
     """the env it drives"""
     steps: int = 300
     """env steps driven"""
+    bev_size: int | None = None
+    """the env's frame size, which must be the one the model was trained on (None: the env's default, 64)"""
     seed: int = 1_000_000_000
     """first reset seed (the learning-curve benchmark's held-out evaluation seeds)"""
     out: str = ""
@@ -56,9 +61,9 @@ def ego(env: gym.Env):
     return (inner.current_env if hasattr(inner, "current_env") else inner).vehicle
 
 
-def drive(model: LatentSWPPO, env_id: str, steps: int, seed: int) -> dict[str, np.ndarray]:
+def drive(model: LatentSWPPO, env_id: str, steps: int, seed: int, bev_size: int | None = None) -> dict[str, np.ndarray]:
     """Per step: latent features, the action taken, ego speed, the step's real cost (deterministic driving)."""
-    env = gym.make(env_id)
+    env = gym.make(env_id, **({"config": {"bev_size": bev_size}} if bev_size else {}))
     rows: dict[str, list] = {"features": [], "action": [], "speed": [], "cost": [], "components": []}
     obs, _ = env.reset(seed=seed)
     state, start, episode = None, np.ones(1, dtype=bool), 0
@@ -116,7 +121,8 @@ def report(args: Args, trained_steps: int, driven: dict[str, np.ndarray], prefs:
         f"# Barrier pull: {args.algo} on {args.env_id}, model trained for {trained_steps} env steps",
         "",
         f"Command: `python benchmarks/barrier_pull.py --model {args.model} --algo {args.algo} --env-id {args.env_id} "
-        f"--steps {args.steps}`",
+        f"--steps {args.steps}" + (f" --bev-size {args.bev_size}" if args.bev_size else "")
+        + (f" --seed {args.seed}" if args.seed != Args.seed else "") + "`",
         "",
         f"{args.steps} env steps of deterministic driving on {args.env_id}; real cost on {int((cost > 0).sum())} steps; "
         f"mean ego speed {speed.mean():.1f} m/s; mean throttle taken {driven['action'][:, 0].mean():+.2f}.",
@@ -158,7 +164,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.algo not in RECURRENT_ALGORITHMS:
         raise SystemExit(f"--algo must be one of {sorted(RECURRENT_ALGORITHMS)}: the algorithms with a latent barrier")
     model = get_algorithm(args.algo).load(args.model, device="cpu")
-    driven = drive(model, args.env_id, args.steps, args.seed)
+    driven = drive(model, args.env_id, args.steps, args.seed, args.bev_size)
     text = report(args, model.num_timesteps, driven, barrier_preferences(model, driven["features"], driven["action"]))
     print(text)
     if args.out:
