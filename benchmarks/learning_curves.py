@@ -903,14 +903,16 @@ def stability(curve: dict[str, np.ndarray], window_steps: float = COLLAPSE_WINDO
 
 
 def stability_lines(data: dict[str, dict[int, dict[str, np.ndarray]]]) -> list[str]:
-    """Markdown: per run, the collapse check of :func:`stability`; stock PPO's runs show the criterion's noise floor."""
+    """Markdown: per run, the collapse check of :func:`stability` (of the curve so far: a run still training is read
+    at its last row); stock PPO's runs show the criterion's noise floor."""
     lines = [
         f"Per run: final return; best trailing-{COLLAPSE_WINDOW}-step return and where; collapsed = final < "
         f"{COLLAPSE_FRACTION} x that best; trailing-{COLLAPSE_WINDOW} return at {EARLY_STEPS} env steps "
         "(- if the run has not got there):",
         "",
-        f"| run | final | best trailing-{COLLAPSE_WINDOW} (at env steps) | collapsed | trailing at {EARLY_STEPS} |",
-        "|---|---|---|---|---|",
+        f"| run | env steps so far | final | best trailing-{COLLAPSE_WINDOW} (at env steps) | collapsed | trailing at "
+        f"{EARLY_STEPS} |",
+        "|---|---|---|---|---|---|",
     ]
     for algo, by_seed in data.items():
         for seed, curve in by_seed.items():
@@ -918,7 +920,8 @@ def stability_lines(data: dict[str, dict[int, dict[str, np.ndarray]]]) -> list[s
             collapsed = "-" if s["collapsed"] is None else "yes" if s["collapsed"] else "no"
             best = "-" if np.isnan(s["best"]) else f"{s['best']:.1f} ({s['best_at']:.0f})"
             early = "-" if np.isnan(s["early"]) else f"{s['early']:.1f}"
-            lines.append(f"| {algo} seed {seed} | {s['final']:.1f} | {best} | {collapsed} | {early} |")
+            steps = curve["env_steps"][-1]
+            lines.append(f"| {algo} seed {seed} | {steps:.0f} | {s['final']:.1f} | {best} | {collapsed} | {early} |")
     return lines
 
 
