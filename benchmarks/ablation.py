@@ -80,7 +80,7 @@ LEARNING_RATES = {"lr1e-4": 1e-4, "lr3e-5": 3e-5}
 def row_overrides(row: str) -> dict[str, Any]:
     """
     The overrides of :data:`BASE` that a row name spells:
-    ``<schedule>_<lr>[_<dist>][_<scale>][_b<coef>][_noslow][_disc][_cpw<weight>]``, e.g. ``s0.4_lr3e-5``,
+    ``<schedule>_<lr>[_<dist>][_<scale>][_b<coef>][_noslow][_disc][_cpw<weight>][_cal]``, e.g. ``s0.4_lr3e-5``,
     ``s0.4_lr3e-5_beta_minibatch``, ``s0.4_lr3e-5_b0.1``, ``s0.4_lr3e-5_disc_cpw10`` (``cpw``: the cost head's
     ``cost_pos_weight``).
     """
@@ -102,6 +102,10 @@ def row_overrides(row: str) -> dict[str, Any]:
     for part in rest:
         if part == "disc":
             continue  # an env setting: row_env_config
+        if part == "cal":
+            # a marker, no override: the unsafe labels come from the calibrated cost probability, as they do since
+            # cost_probability undid cost_pos_weight; the _cpw rows without it ran before, on the head's own sigmoid
+            continue
         if part.startswith("cpw"):
             overrides["world_model_kwargs"] = {**BASE["world_model_kwargs"], "cost_pos_weight": float(part[3:])}
         elif part.startswith("b"):

@@ -11,6 +11,7 @@ Build it from a preset and overrides, as an algorithm's ``world_model_kwargs`` w
 """
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -293,9 +294,18 @@ class LatentWorldModel(nn.Module):
         """:return: logits of ``P(c_t = 1)``, ``(...)``"""
         return self.cost_head(features).squeeze(-1)
 
-    def cost_probability(self, features: th.Tensor) -> th.Tensor:
-        """:return: ``P(c_t = 1)``, ``(...)``"""
-        return th.sigmoid(self.cost_logits(features))
+    def cost_probability(self, features: th.Tensor, calibrated: bool = True) -> th.Tensor:
+        """
+        :param calibrated: undo ``cost_pos_weight``: a BCE whose positive term weighs ``w`` learns odds ``w`` times the
+            true ones, so the head's logit minus ``log(w)`` is the logit of ``P(c_t = 1)``. ``False`` gives the head's
+            own sigmoid, which is what this method returned before (the barrier's unsafe labels then marked
+            most states unsafe at ``w = 10``: docs/latent_swppo.md). With ``w = 1`` both are the same.
+        :return: ``P(c_t = 1)``, ``(...)``
+        """
+        logits = self.cost_logits(features)
+        if calibrated and self.config.cost_pos_weight != 1.0:
+            logits = logits - math.log(self.config.cost_pos_weight)
+        return th.sigmoid(logits)
 
     def cont_logits(self, features: th.Tensor) -> th.Tensor:
         """:return: logits of ``P(cont_t = 1)`` with ``cont = 1 - is_terminal``, ``(...)``"""
@@ -343,7 +353,9 @@ class LatentWorldModel(nn.Module):
         total = sum(cfg.loss_scales[name] * term for name, term in terms.items())
 
         with th.no_grad():
-            cost_prob = th.sigmoid(cost_logit)
+            # the calibrated probability, as cost_probability gives it (the same when cost_pos_weight is 1)
+            shift = math.log(cfg.cost_pos_weight) if cfg.cost_pos_weight != 1.0 else 0.0
+            cost_prob = th.sigmoid(cost_logit - shift) if shift else th.sigmoid(cost_logit)
             diagnostics = {
                 "kl": kl_value.mean(),
                 "prior_entropy": gaussian_entropy(prior.std).mean(),
