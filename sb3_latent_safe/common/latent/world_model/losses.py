@@ -34,6 +34,7 @@ from torch.autograd.function import once_differentiable
 __all__ = [
     "RECON_LOSSES",
     "bernoulli_loss",
+    "bernoulli_targets",
     "foreground_weights",
     "gaussian_entropy",
     "gaussian_kl",
@@ -97,8 +98,7 @@ class _WeightedBCE(th.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx: Any, logits: th.Tensor, frames: th.Tensor, weights: th.Tensor | None) -> th.Tensor:
-        target = frames.to(logits.dtype).mul_(1.0 / 255.0)
+    def forward(ctx: Any, logits: th.Tensor, target: th.Tensor, weights: th.Tensor | None) -> th.Tensor:
         pixel_loss = F.softplus(logits).addcmul_(target, logits, value=-1.0)  # BCE = softplus(x) - t * x
         if weights is not None:
             pixel_loss.mul_(weights)
@@ -135,8 +135,21 @@ def foreground_weights(frames: th.Tensor, foreground_share: float = 0.5) -> th.T
     return th.where(foreground, w_fg, w_bg)
 
 
+def bernoulli_targets(frames: th.Tensor, dtype: th.dtype = th.float32) -> th.Tensor:
+    """
+    :param frames: ``uint8`` frames, any shape and memory layout (kept)
+    :return: ``frames / 255`` as computed for the BCE targets of :func:`reconstruction_loss` (a multiplication by
+        ``1 / 255``), in ``dtype``
+    """
+    return frames.to(dtype).mul_(1.0 / 255.0)
+
+
 def reconstruction_loss(
-    logits: th.Tensor, frames: th.Tensor, mode: str = "balanced_bce", foreground_share: float = 0.5
+    logits: th.Tensor,
+    frames: th.Tensor,
+    mode: str = "balanced_bce",
+    foreground_share: float = 0.5,
+    targets: th.Tensor | None = None,
 ) -> th.Tensor:
     """
     Per-frame reconstruction loss (see the module docstring), summed over channels and pixels.
@@ -146,6 +159,8 @@ def reconstruction_loss(
     :param mode: ``"balanced_bce"`` (BCE with :func:`foreground_weights`), ``"bce"`` (plain per-pixel BCE) or
         ``"mse"`` (squared error of ``sigmoid(logits)``: the plain baseline, which loses small objects)
     :param foreground_share: in ``"balanced_bce"``, the share of a channel's weight on its foreground pixels
+    :param targets: ``bernoulli_targets(frames, logits.dtype)`` if the caller has it already (the BCE modes reuse
+        it, not modifying it; ``"mse"`` ignores it)
     :return: ``(N,)``
     """
     if frames.dtype != th.uint8:
@@ -158,7 +173,11 @@ def reconstruction_loss(
         weights = foreground_weights(frames, foreground_share).to(logits.dtype)
     else:
         raise ValueError(f"recon_loss must be one of {RECON_LOSSES}, got {mode!r}")
-    return _WeightedBCE.apply(logits, frames, weights).sum(-1)
+    if targets is None:
+        targets = bernoulli_targets(frames, logits.dtype)
+    elif targets.shape != frames.shape or targets.dtype != logits.dtype:
+        raise ValueError(f"targets must be {tuple(frames.shape)} {logits.dtype}, got {tuple(targets.shape)} {targets.dtype}")
+    return _WeightedBCE.apply(logits, targets, weights).sum(-1)
 
 
 def bernoulli_loss(logits: th.Tensor, target: th.Tensor, pos_weight: float = 1.0) -> th.Tensor:

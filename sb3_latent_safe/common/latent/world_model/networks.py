@@ -5,9 +5,15 @@ from collections.abc import Sequence
 import torch as th
 from torch import nn
 
-__all__ = ["ACTIVATIONS", "ConvDecoder", "ConvEncoder", "dense", "mlp"]
+__all__ = ["ACTIVATIONS", "INPLACE_ACTIVATIONS", "ConvDecoder", "ConvEncoder", "dense", "mlp"]
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {"elu": nn.ELU, "relu": nn.ReLU, "silu": nn.SiLU, "tanh": nn.Tanh}
+#: activations whose in-place version autograd can differentiate (from the result)
+INPLACE_ACTIVATIONS = ("elu", "relu")
+
+
+def _make_activation(activation: type[nn.Module], inplace: bool) -> nn.Module:
+    return activation(inplace=True) if inplace else activation()  # type: ignore[call-arg]
 
 
 def _check_image_size(height: int, width: int, depth: int) -> tuple[int, int]:
@@ -34,6 +40,8 @@ class ConvEncoder(nn.Module):
     :param kernel_size: kernel of every conv layer (paper: 3)
     :param embed_dim: size of a final linear layer (paper: 1024); ``None`` keeps the flattened conv output
     :param activation: activation class
+    :param inplace: apply the activations in place (``nn.ELU`` and ``nn.ReLU`` only; see
+        :attr:`~sb3_latent_safe.common.latent.world_model.WorldModelConfig.inplace_activations`)
     """
 
     def __init__(
@@ -45,6 +53,7 @@ class ConvEncoder(nn.Module):
         kernel_size: int,
         embed_dim: int | None,
         activation: type[nn.Module],
+        inplace: bool = False,
     ):
         super().__init__()
         out_h, out_w = _check_image_size(height, width, len(channels))
@@ -52,12 +61,13 @@ class ConvEncoder(nn.Module):
         previous = in_channels
         for out in channels:
             # padding (k-1)//2 with stride 2 halves an even size exactly for k in {3, 4, 5}
-            layers += [nn.Conv2d(previous, out, kernel_size, stride=2, padding=(kernel_size - 1) // 2), activation()]
+            conv = nn.Conv2d(previous, out, kernel_size, stride=2, padding=(kernel_size - 1) // 2)
+            layers += [conv, _make_activation(activation, inplace)]
             previous = out
         layers.append(nn.Flatten())
         flat = previous * out_h * out_w
         if embed_dim:
-            layers += [nn.Linear(flat, embed_dim), activation()]
+            layers += [nn.Linear(flat, embed_dim), _make_activation(activation, inplace)]
         self.net = nn.Sequential(*layers)
         self.embed_dim = embed_dim or flat
         self.to(memory_format=th.channels_last)  # about 1.5x faster convolutions on CPU (oneDNN), fine on CUDA
@@ -83,6 +93,7 @@ class ConvDecoder(nn.Module):
     :param channels: the encoder's channels (used in reverse order)
     :param kernel_size: kernel of every transposed conv
     :param activation: activation class
+    :param inplace: apply the activations in place (as :class:`ConvEncoder`)
     """
 
     def __init__(
@@ -94,10 +105,13 @@ class ConvDecoder(nn.Module):
         channels: Sequence[int],
         kernel_size: int,
         activation: type[nn.Module],
+        inplace: bool = False,
     ):
         super().__init__()
         self.start_shape = (channels[-1], *_check_image_size(height, width, len(channels)))
-        self.linear = nn.Sequential(nn.Linear(feature_dim, int(th.Size(self.start_shape).numel())), activation())
+        self.linear = nn.Sequential(
+            nn.Linear(feature_dim, int(th.Size(self.start_shape).numel())), _make_activation(activation, inplace)
+        )
         padding = (kernel_size - 1) // 2
         output_padding = 2 + 2 * padding - kernel_size  # makes out = 2 * in for stride 2
         layers: list[nn.Module] = []
@@ -106,7 +120,7 @@ class ConvDecoder(nn.Module):
         for i, out in enumerate(widths):
             layers.append(nn.ConvTranspose2d(previous, out, kernel_size, 2, padding, output_padding))
             if i < len(widths) - 1:
-                layers.append(activation())
+                layers.append(_make_activation(activation, inplace))
             previous = out
         self.net = nn.Sequential(*layers)
         self.to(memory_format=th.channels_last)

@@ -25,11 +25,19 @@ from sb3_latent_safe.common.latent.type_aliases import SequenceBatch
 from sb3_latent_safe.common.latent.world_model.losses import (
     RECON_LOSSES,
     bernoulli_loss,
+    bernoulli_targets,
     gaussian_entropy,
     masked_mean,
     reconstruction_loss,
 )
-from sb3_latent_safe.common.latent.world_model.networks import ACTIVATIONS, ConvDecoder, ConvEncoder, mlp
+from sb3_latent_safe.common.latent.world_model.memory import retain_freed_memory
+from sb3_latent_safe.common.latent.world_model.networks import (
+    ACTIVATIONS,
+    INPLACE_ACTIVATIONS,
+    ConvDecoder,
+    ConvEncoder,
+    mlp,
+)
 from sb3_latent_safe.common.latent.world_model.rssm import RSSM, RSSMState
 
 __all__ = ["LOSS_TERMS", "PRESETS", "LatentWorldModel", "WorldModelConfig", "WorldModelLoss"]
@@ -71,6 +79,17 @@ class WorldModelConfig:
     :param learning_rate: Adam learning rate of :meth:`LatentWorldModel.make_optimizer`
     :param adam_eps: Adam epsilon
     :param max_grad_norm: gradient-norm clip of :meth:`LatentWorldModel.update`
+    :param inplace_activations: opt-in speed flag (default off): the activations of the encoder and decoder
+        (after each convolution and after their linear layers) run in place, ``"elu"`` and ``"relu"`` only. That
+        saves a full-size output per layer, and for ELU the backward computes the derivative from the output
+        (``y + 1`` where ``x <= 0``) instead of ``exp(x)``: the same function, with float32 rounding differences
+        (ReLU's gradients stay exact). ``benchmarks/results/world_model_speed.md`` measures it
+    :param retain_freed_memory: on (the default), the first :meth:`LatentWorldModel.update` raises glibc's mmap and
+        trim thresholds for the whole process (:func:`~sb3_latent_safe.common.latent.world_model.memory.retain_freed_memory`),
+        so that the activation buffers freed after an update are reused instead of being faulted in again; the same
+        results bit for bit and the same peak memory (measured), but the process keeps its peak memory between updates.
+        A no-op off Linux/glibc and where ``MALLOC_MMAP_THRESHOLD_`` or ``MALLOC_TRIM_THRESHOLD_`` is set;
+        ``False`` leaves malloc alone (once set, the thresholds stay for the process)
     """
 
     encoder_channels: tuple[int, ...] = (8, 16, 32, 64)
@@ -93,6 +112,8 @@ class WorldModelConfig:
     learning_rate: float = 6e-4
     adam_eps: float = 1e-5
     max_grad_norm: float = 100.0
+    inplace_activations: bool = False
+    retain_freed_memory: bool = True
 
     def __post_init__(self) -> None:
         # YAML gives lists; a frozen dataclass needs object.__setattr__ to normalise them
@@ -115,6 +136,11 @@ class WorldModelConfig:
             raise ValueError(f"kernel_size must be 3, 4 or 5, got {self.kernel_size}")
         if self.cost_pos_weight <= 0:
             raise ValueError(f"cost_pos_weight must be > 0, got {self.cost_pos_weight}")
+        for name in ("inplace_activations", "retain_freed_memory"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"{name} must be a bool, got {getattr(self, name)!r}")
+        if self.inplace_activations and self.activation not in INPLACE_ACTIVATIONS:
+            raise ValueError(f"inplace_activations needs activation in {list(INPLACE_ACTIVATIONS)}, got {self.activation!r}")
 
     @classmethod
     def from_preset(cls, preset: str = "default", **overrides: Any) -> "WorldModelConfig":
@@ -221,8 +247,9 @@ class LatentWorldModel(nn.Module):
         action_dim = int(action_space.shape[0])
         activation = ACTIVATIONS[config.activation]
 
+        inplace = config.inplace_activations
         self.encoder = ConvEncoder(
-            channels, height, width, config.encoder_channels, config.kernel_size, config.embed_dim, activation
+            channels, height, width, config.encoder_channels, config.kernel_size, config.embed_dim, activation, inplace
         )
         self.rssm = RSSM(
             action_dim,
@@ -238,7 +265,7 @@ class LatentWorldModel(nn.Module):
         )
         feature_dim = self.rssm.feature_dim
         self.decoder = ConvDecoder(
-            feature_dim, channels, height, width, config.encoder_channels, config.kernel_size, activation
+            feature_dim, channels, height, width, config.encoder_channels, config.kernel_size, activation, inplace
         )
 
         def head() -> nn.Sequential:
@@ -271,8 +298,21 @@ class LatentWorldModel(nn.Module):
         if tuple(obs.shape[-3:]) != self.obs_shape:
             raise ValueError(f"obs must have shape (..., {', '.join(map(str, self.obs_shape))}), got {tuple(obs.shape)}")
         lead = obs.shape[:-3]
-        frames = obs.reshape(-1, *self.obs_shape).float().mul_(1.0 / 255.0).sub_(0.5)  # (..., C, H, W) -> (N, C, H, W)
-        return self.encoder(frames).reshape(*lead, -1)
+        return self._encode_frames(obs.reshape(-1, *self.obs_shape)).reshape(*lead, -1)
+
+    def _encode_frames(self, frames: th.Tensor) -> th.Tensor:
+        """
+        :param frames: ``(N, C, H, W)`` ``uint8``, any memory layout
+        :return: embeddings ``(N, E)``
+        """
+        # Permute the uint8 frames to the encoder's channels-last layout before the float conversion: the same values
+        # as converting first, at a quarter of the bytes moved, and the encoder's own layout change becomes a no-op.
+        frames = frames.contiguous(memory_format=th.channels_last)
+        return self._encode_scaled(bernoulli_targets(frames))
+
+    def _encode_scaled(self, scaled: th.Tensor) -> th.Tensor:
+        """:param scaled: ``frames / 255`` (:func:`bernoulli_targets`), ``(N, C, H, W)``, kept unchanged"""
+        return self.encoder(scaled.sub(0.5))  # the encoder's input is frames / 255 - 0.5
 
     def decode(self, features: th.Tensor) -> th.Tensor:
         """
@@ -331,13 +371,19 @@ class LatentWorldModel(nn.Module):
         for name, value in zip(SequenceBatch._fields[1:], batch[1:], strict=True):
             assert value.shape[:2] == (batch_size, length), f"{name} has shape {tuple(value.shape)}, expected (B, L) first"
 
-        embed = self.encode(obs)  # (B, L, E)
+        # (B*L, C, H, W) uint8 in the conv stacks' channels-last layout, shared by the encoder and the reconstruction
+        # loss (whose elementwise passes over the decoder's channels-last logits then run on matching layouts)
+        frames = obs.flatten(0, 1).contiguous(memory_format=th.channels_last)
+        scaled = bernoulli_targets(frames)  # frames / 255: the encoder's input (minus 0.5) and the BCE targets
+        embed = self._encode_scaled(scaled).reshape(batch_size, length, -1)  # (B, L, E)
         post, prior = self.rssm.observe(embed, actions, is_first)
         feat = self.features(post)  # (B, L, F)
         kl_loss, kl_value = self.rssm.kl_loss(post, prior, cfg.free_nats, cfg.kl_balance)
 
         logits = self.decode(feat)  # (B, L, C, H, W)
-        recon_loss = reconstruction_loss(logits.flatten(0, 1), obs.flatten(0, 1), cfg.recon_loss, cfg.foreground_share)
+        recon_loss = reconstruction_loss(
+            logits.flatten(0, 1), frames, cfg.recon_loss, cfg.foreground_share, targets=scaled.to(logits.dtype)
+        )
 
         valid = ~is_first
         reward_pred = self.reward(feat)
@@ -402,6 +448,8 @@ class LatentWorldModel(nn.Module):
         :return: the metrics (with ``grad_norm``) and the detached posterior states ``(B, L)``, the start states of
             imagination
         """
+        if self.config.retain_freed_memory:
+            retain_freed_memory()
         self.train()
         total, _, metrics, post = self.compute_loss(batch)
         optimizer.zero_grad(set_to_none=True)
