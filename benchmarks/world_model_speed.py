@@ -8,10 +8,11 @@ How it keeps the comparison honest: every variant lives in its own worker proces
 one importing ``sb3_latent_safe`` from a git worktree of ``--base-commit`` (made with ``git worktree add`` if
 ``--base-root`` does not exist), the others from this checkout. The workers build the model from the same seed and
 the same batch, and the parent drives them in turn, one at a time (rounds of ``--updates`` updates each; the order
-rotates every round), so machine load hits every variant alike; the figure of a variant is the median over rounds
-of its time divided by the base's time in the same round. A second base worker (``base (A/A)``) shows the noise of
-that ratio. Exactness: each worker builds a fresh model and runs ``--exact-updates`` updates on the batch; its
-parameters are compared with the base's (``torch.equal``, else the largest absolute difference).
+rotates every round), so machine load hits every variant alike; the figure of a variant is the median over rounds of
+its time divided by the base's time in the same round. A second base worker (``base (A/A)``) shows the noise of that
+ratio. Each worker also reports its minor page faults and system CPU time per update (``getrusage``). Exactness:
+each worker builds a fresh model and runs ``--exact-updates`` updates on the batch; its parameters are compared with
+the base's (``torch.equal``, else the largest absolute difference).
 
 Usage::
 
@@ -23,6 +24,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import resource
 import shlex
 import statistics
 import subprocess
@@ -141,10 +143,14 @@ def _worker() -> None:
     for line in sys.stdin:
         command = json.loads(line)
         if command["op"] == "time":
+            usage = resource.getrusage(resource.RUSAGE_SELF)
             start = time.perf_counter()
             for _ in range(command["n"]):
                 model.update(batch, optimizer)
-            print(json.dumps({"seconds": time.perf_counter() - start}), flush=True)
+            seconds = time.perf_counter() - start
+            after = resource.getrusage(resource.RUSAGE_SELF)
+            result = dict(seconds=seconds, minflt=after.ru_minflt - usage.ru_minflt, stime=after.ru_stime - usage.ru_stime)
+            print(json.dumps(result), flush=True)
         elif command["op"] == "exact":
             th.manual_seed(seed + 1)  # the same sampling noise in every worker
             fresh, fresh_optimizer = build()
@@ -232,10 +238,15 @@ def main(args: Args) -> None:
             print(f"{name}: {exact[name]}", flush=True)
 
         times: dict[str, list[float]] = {w.name: [] for w in workers}
+        faults: dict[str, list[float]] = {w.name: [] for w in workers}
+        system: dict[str, list[float]] = {w.name: [] for w in workers}
         for r in range(args.rounds):
             order = workers[r % len(workers) :] + workers[: r % len(workers)]
             for worker in order:
-                times[worker.name].append(worker.call(op="time", n=args.updates)["seconds"] / args.updates)
+                result = worker.call(op="time", n=args.updates)
+                times[worker.name].append(result["seconds"] / args.updates)
+                faults[worker.name].append(result["minflt"] / args.updates)
+                system[worker.name].append(result["stime"] / args.updates)
             latest = ", ".join(f"{k} {v[-1] * 1e3:.0f} ms" for k, v in times.items())
             print(f"round {r + 1}/{args.rounds}: {latest}", flush=True)
     finally:
@@ -249,7 +260,8 @@ def main(args: Args) -> None:
         rows.append(
             f"| {name} | {'base worktree' if source == 'base' else 'this checkout'} | "
             f"{json.dumps(kwargs) if kwargs else 'defaults'} | {' '.join(f'{k}={v}' for k, v in env.items()) or '-'} | "
-            f"{statistics.median(times[name]) * 1e3:.0f} | "
+            f"{statistics.median(times[name]) * 1e3:.0f} | {statistics.median(faults[name]):.0f} | "
+            f"{statistics.median(system[name]) * 1e3:.0f} | "
             f"{statistics.median(ratios):.3f} | {min(ratios):.3f} - {max(ratios):.3f} | {exact[name]} |"
         )
     load = "{:.2f} / {:.2f} / {:.2f}"
@@ -273,8 +285,8 @@ def main(args: Args) -> None:
             "seed and batch, against the base's.",
             "",
             "| variant | code | world_model_kwargs on top | worker environment | ms / update (median) | "
-            "time / base (median over rounds) | range | exactness |",
-            "|---|---|---|---|---|---|---|---|",
+            "minor page faults / update | system ms / update | time / base (median over rounds) | range | exactness |",
+            "|---|---|---|---|---|---|---|---|---|---|",
             *rows,
             "",
             "Per-round ms / update: " + "; ".join(f"{k}: " + ", ".join(f"{t * 1e3:.0f}" for t in v) for k, v in times.items()),
