@@ -38,11 +38,14 @@ pytestmark = pytest.mark.usefixtures("one_thread_per_module")
 def trained_lanekeep():
     """A LatentSWPPO trained for 1536 steps on LaneKeep (32 px frames), shared by the tests that read it."""
     th.manual_seed(0)
-    # costs are rare (about 6% of the steps): a positive-class weight keeps the cost head from calling every state safe
+    # Costs are rare (about 6% of the steps): a positive-class weight gives the cost head the gradient to tell them
+    # apart. Its probability is calibrated (the weight undone), and after 1536 steps no state reaches 0.5, so the
+    # labels here mark unsafe from 0.1 (about twice the base rate): the tests that read it check that the barrier
+    # learns the labels it is given, whatever the threshold.
     wm_kwargs = {**TINY_WM, "cost_pos_weight": 10.0}
     # learning rate 3e-4 (the default before the ablation picked 3e-5): the barrier, which learns at the same rate,
     # separates the labels within these few updates
-    tiny = {**TINY, "collect_interval": 8, "world_model_kwargs": wm_kwargs, "learning_rate": 3e-4}
+    tiny = {**TINY, "collect_interval": 8, "world_model_kwargs": wm_kwargs, "learning_rate": 3e-4, "unsafe_threshold": 0.1}
     model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **tiny)
     model.recorder = recorded(model)
     model.learn(1536)

@@ -3,6 +3,7 @@
 from sb3_latent_safe.common.latent.world_model.losses import (
     RECON_LOSSES,
     bernoulli_loss,
+    bernoulli_targets,
     foreground_weights,
     gaussian_entropy,
     gaussian_kl,
@@ -14,6 +15,7 @@ from sb3_latent_safe.common.latent.world_model.losses import (
 __all__ = [
     "RECON_LOSSES",
     "bernoulli_loss",
+    "bernoulli_targets",
     "foreground_weights",
     "gaussian_entropy",
     "gaussian_kl",
