@@ -66,3 +66,11 @@ def test_trainmix_benchmark_preset_builds_the_benchmark_model(monkeypatch):
     assert model.policy.world_model.config.cost_pos_weight == 10.0
     assert model.batch_size == 3840 and model.n_epochs == 1 and model.learning_rate == 3e-5
     env.close()
+
+
+def test_world_model_speed_benchmark_times_the_preset_world_model(monkeypatch):
+    # benchmarks/world_model_speed.py keeps a copy (its base worktree may predate the preset): the copy must not drift
+    monkeypatch.syspath_prepend(BENCHMARKS)
+    monkeypatch.setattr(sys, "argv", ["world_model_speed.py"])
+    world_model_speed = pytest.importorskip("world_model_speed")
+    assert world_model_speed.BENCHMARK_WORLD_MODEL == TRAINMIX_BENCHMARK.kwargs()["world_model_kwargs"]
