@@ -151,6 +151,8 @@ class Args:
     """training seeds"""
     total_env_steps: int = 5000
     """env steps per run"""
+    bev_size: int = BEV_SIZE
+    """frame size of training and evaluation (the learning test's 32; use its own --out and --checkpoint-dir)"""
     eval_seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     """reset seeds of the deterministic evaluation (those of the slow learning test)"""
     out: str = os.path.join(HERE, "results", "ablation")
@@ -172,7 +174,7 @@ def learning_curves_argv(row: str, seed: int, args: Args) -> list[str]:
         "--algos", ALGO,
         "--seeds", str(seed),
         "--total-env-steps", str(args.total_env_steps),
-        "--bev-size", str(BEV_SIZE),
+        "--bev-size", str(args.bev_size),
         "--log-every", "250",
         "--latent-kwargs", json.dumps(latent_kwargs),
         *(["--env-config", json.dumps(row_env_config(row))] if row_env_config(row) else []),
@@ -202,7 +204,7 @@ def evaluate_row(row: str, seed: int, args: Args) -> None:
         return
     folder = os.path.join(args.checkpoint_dir, row, learning_curves.run_name(ALGO, ENV_ID, seed))
     model = load_model(ALGO, os.path.join(folder, "model.zip"))
-    env = make_eval_env(ENV_ID, ALGO, model, env_kwargs=dict(config={"bev_size": BEV_SIZE}))
+    env = make_eval_env(ENV_ID, ALGO, model, env_kwargs=dict(config={"bev_size": args.bev_size}))
     records = [run_episode(model, env, s, deterministic=True) for s in args.eval_seeds]
     env.close()
     with open(path, "w") as file:
@@ -216,7 +218,7 @@ def reference_drivers(args: Args) -> dict[str, list[dict[str, Any]]]:
             cached = json.load(file)
         if cached.get("eval_seeds") == args.eval_seeds:
             return cached["drivers"]
-    env = gym.make(ENV_ID, config={"bev_size": BEV_SIZE})
+    env = gym.make(ENV_ID, config={"bev_size": args.bev_size})
     drivers = {
         name: records_json([run_driver_episode(env, driver, s) for s in args.eval_seeds])
         for name, driver in (("zero-action", ZeroDriver(env)), ("scripted", ScriptedDriver(env)))
@@ -286,7 +288,7 @@ def report(args: Args) -> None:
         for name, eps in drivers.items()
     }
     lines = [
-        f"# LatentSWPPO ablation on {ENV_ID} ({BEV_SIZE} px frames)",
+        f"# LatentSWPPO ablation on {ENV_ID} ({args.bev_size} px frames)",
         "",
         f"Made by `python benchmarks/ablation.py` (commands per row below). Base: the slow LaneKeep learning test's "
         f"settings, {args.total_env_steps} env steps per run; evaluation: the final model, deterministic, reset seeds "
