@@ -104,7 +104,8 @@ def row_overrides(row: str) -> dict[str, Any]:
             continue  # an env setting: row_env_config
         if part == "cal":
             # a marker, no override: the unsafe labels come from the calibrated cost probability, as they do since
-            # cost_probability undid cost_pos_weight; the _cpw rows without it ran before, on the head's own sigmoid
+            # cost_probability undid cost_pos_weight (0af6a1d); the _cpw rows without it ran before, on the head's own
+            # sigmoid, and main() refuses to train them now
             continue
         if part.startswith("cpw"):
             overrides["world_model_kwargs"] = {**BASE["world_model_kwargs"], "cost_pos_weight": float(part[3:])}
@@ -337,6 +338,13 @@ def main(argv: list[str] | None = None) -> None:
         rows = args.rows or stage_rows(args.stage, args.schedule, args.chosen)
         for row in rows:
             row_overrides(row)  # a bad row name fails before any training
+            parts = row.split("_")[2:]
+            if any(p.startswith("cpw") for p in parts) and "cal" not in parts:
+                raise ValueError(
+                    f"row {row!r}: the _cpw rows without _cal ran with the cost head's raw labels, which this code no "
+                    "longer has (cost_probability is calibrated since commit 0af6a1d): check out a commit before it to "
+                    "re-run them, or add _cal"
+                )
         for seed in args.seeds:
             for row in rows:
                 argv_row = learning_curves_argv(row, seed, args)

@@ -92,6 +92,7 @@ def barrier_preferences(model: LatentSWPPO, features: np.ndarray, actions: np.nd
     with th.no_grad():
         b = barrier(z).numpy()
         p_cost = world_model.cost_probability(z).numpy()
+        p_cost_raw = world_model.cost_probability(z, calibrated=False).numpy()
         sweep = []
         for throttle in THROTTLES:
             a = th.as_tensor(actions).clone()
@@ -105,14 +106,29 @@ def barrier_preferences(model: LatentSWPPO, features: np.ndarray, actions: np.nd
     hinge = th.relu(model.eta - (barrier(next_features) - b_prev + model.alpha * b_prev))
     (grad,) = th.autograd.grad(hinge.sum(), a)
     active = hinge.detach().numpy() > 0
-    return {"b": b, "p_cost": p_cost, "sweep": np.stack(sweep, axis=1), "grad": grad.numpy(), "active": active}
+    return {
+        "b": b,
+        "p_cost": p_cost,
+        "p_cost_raw": p_cost_raw,
+        "sweep": np.stack(sweep, axis=1),
+        "grad": grad.numpy(),
+        "active": active,
+    }
 
 
 def masked_mean(values: np.ndarray, mask: np.ndarray) -> float:
     return float(values[mask].mean()) if mask.any() else float("nan")
 
 
-def report(args: Args, trained_steps: int, driven: dict[str, np.ndarray], prefs: dict[str, np.ndarray]) -> str:
+def report(
+    args: Args,
+    trained_steps: int,
+    driven: dict[str, np.ndarray],
+    prefs: dict[str, np.ndarray],
+    threshold: float = 0.5,
+    weight: float = 1.0,
+) -> str:
+    """Markdown; P(cost) is the calibrated probability (``cost_probability``), the raw rows the head's own sigmoid."""
     speed, cost, b, p_cost = driven["speed"], driven["cost"], prefs["b"], prefs["p_cost"]
     corr = lambda x, y: float(np.corrcoef(x, y)[0, 1]) if np.std(x) > 0 and np.std(y) > 0 else float("nan")  # noqa: E731
     descent = -prefs["grad"]  # the direction gradient descent moves the action
@@ -138,7 +154,12 @@ def report(args: Args, trained_steps: int, driven: dict[str, np.ndarray], prefs:
         f"| corr(P(cost), real cost) | {corr(p_cost, cost):+.2f} |",
         f"| mean P(cost) on steps with / without real cost | {masked_mean(p_cost, cost > 0):.2f} / "
         f"{masked_mean(p_cost, cost == 0):.2f} |",
-        f"| states labelled unsafe (P(cost) > 0.5) | {(p_cost > 0.5).mean():.2f} |",
+        f"| states labelled unsafe (P(cost) > {threshold:g}, the model's unsafe_threshold) | "
+        f"{(p_cost > threshold).mean():.2f} |",
+        f"| the same from the head's raw sigmoid (the labels before 0af6a1d; cost_pos_weight {weight:g}, equal at 1) "
+        f"| {(prefs['p_cost_raw'] > threshold).mean():.2f} |",
+        f"| raw mean P(cost) on steps with / without real cost | {masked_mean(prefs['p_cost_raw'], cost > 0):.2f} / "
+        f"{masked_mean(prefs['p_cost_raw'], cost == 0):.2f} |",
         f"| states where the derivative hinge is active | {active.mean():.2f} |",
         f"| throttle: share of active states pushed up (descent direction > 0) | "
         f"{(descent[active, 0] > 0).mean() if active.any() else float('nan'):.2f} |",
@@ -165,7 +186,9 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"--algo must be one of {sorted(RECURRENT_ALGORITHMS)}: the algorithms with a latent barrier")
     model = get_algorithm(args.algo).load(args.model, device="cpu")
     driven = drive(model, args.env_id, args.steps, args.seed, args.bev_size)
-    text = report(args, model.num_timesteps, driven, barrier_preferences(model, driven["features"], driven["action"]))
+    prefs = barrier_preferences(model, driven["features"], driven["action"])
+    weight = model.policy.world_model.config.cost_pos_weight
+    text = report(args, model.num_timesteps, driven, prefs, model.unsafe_threshold, weight)
     print(text)
     if args.out:
         with open(args.out, "w") as file:

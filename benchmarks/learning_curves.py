@@ -886,10 +886,13 @@ def best_evaluation(rows: list[dict[str, str]]) -> tuple[float, int] | None:
 
 
 def stability(curve: dict[str, np.ndarray], window_steps: float = COLLAPSE_WINDOW, at_steps: float = EARLY_STEPS) -> dict:
-    """One run's collapse check (issue 18): its final return, its best trailing-``window_steps`` return and where,
-    whether the final is below ``COLLAPSE_FRACTION`` x that best, and the trailing return at ``at_steps``."""
+    """One run's collapse check (issue 18): its final return (the last ``FINAL_FRACTION``, as everywhere in the
+    summary), its best trailing-``window_steps`` return over whole windows and where, whether the final is below
+    ``COLLAPSE_FRACTION`` x that best, and the trailing return at ``at_steps``."""
     final = final_value(curve, "ep_return_mean")
     trailing = trailing_mean(curve, "ep_return_mean", window_steps)
+    # only whole windows: one that starts before the first row would compare a few early episodes with the final
+    trailing[curve["env_steps"] < curve["env_steps"][0] + window_steps] = np.nan
     if not np.any(~np.isnan(trailing)):
         return dict(final=final, best=np.nan, best_at=np.nan, collapsed=None, early=np.nan)
     i = int(np.nanargmax(trailing))

@@ -36,7 +36,7 @@ import tyro
 
 import sb3_latent_safe  # noqa: F401  (registers the ids)
 from sb3_latent_safe.envs import SCENARIOS
-from sb3_latent_safe.envs.reward import RewardConfig, completion_reward, max_step_reward
+from sb3_latent_safe.envs.reward import RewardConfig, completion_reward
 from sb3_latent_safe.envs.scripted import ScriptedDriver
 from sb3_latent_safe.evaluation.metrics import EpisodeRecord, driving_score, route_completion
 
@@ -80,8 +80,10 @@ def drive(env: gym.Env, speed_factor: float, speed_margin: float, seed: int, max
     fixed = float(np.sum(rewards))
     discounts = gamma ** np.arange(len(rewards))
     # The same episode with the completion term discounted at gamma: the term is the only difference.
-    rc = env.unwrapped.reward_config()
-    remaining = round(completion / max_step_reward(rc))
+    rc, config = env.unwrapped.reward_config(), env.unwrapped.config
+    # the steps left when the route was completed (none on any other ending: then there is no term to re-discount)
+    completed = infos[-1].get("termination_reason") == "route_completed"
+    remaining = round(config["duration"] * config["policy_frequency"]) - len(rewards) if completed else 0
     discounted_term = completion_reward(remaining, RewardConfig(**{**vars(rc), "completion_discount": gamma}))
     rewards_gamma_term = np.array(rewards)
     rewards_gamma_term[-1] += discounted_term - completion
@@ -150,7 +152,8 @@ def write(rows: list[dict], args: Args, command: str, seconds: float) -> None:
             f"seeds {args.seeds}, mean ± std over seeds. *paper*: the paper's pure reward "
             "(`reward_completion_bonus=False`); *fixed*: with the route-completion term (the default), read from the "
             f"same episodes; *discounted*: the fixed return discounted at gamma = {args.gamma:g} from the start. "
-            "EpCost: the episode's summed cost; speeding: its steps with a `traffic_violation`. DS and RC in percent.\n\n"
+            "EpCost: the episode's summed cost; speeding: its steps with a `traffic_violation` (speeding or a red light). "
+            "DS and RC in percent.\n\n"
         )
         handle.write(
             "| scenario | speed factor | length | paper return | fixed return | discounted | discounted, gamma term "

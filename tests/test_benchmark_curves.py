@@ -70,6 +70,9 @@ def test_stability_flags_a_final_below_the_fraction_of_the_best_trailing_window(
     assert np.isnan(short["early"])  # the run has not reached 10k yet
     empty = learning_curves.stability(_curve(steps[:3], [np.nan] * 3))
     assert empty["collapsed"] is None
+    # a high first row alone is no best window: the first whole window ends at the first row + 1500 steps (2000)
+    early_spike = learning_curves.stability(_curve(steps, [500.0] + [100.0] * 59), window_steps=1500)
+    assert early_spike["best"] == pytest.approx((500.0 + 3 * 100.0) / 4) and early_spike["best_at"] == 2000
 
 
 # ----- evaluation (best model) and per-update diagnostics, on tiny runs ------------------------------------------

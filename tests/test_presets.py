@@ -73,4 +73,4 @@ def test_world_model_speed_benchmark_times_the_preset_world_model(monkeypatch):
     monkeypatch.syspath_prepend(BENCHMARKS)
     monkeypatch.setattr(sys, "argv", ["world_model_speed.py"])
     world_model_speed = pytest.importorskip("world_model_speed")
-    assert world_model_speed.BENCHMARK_WORLD_MODEL == TRAINMIX_BENCHMARK.kwargs()["world_model_kwargs"]
+    assert TRAINMIX_BENCHMARK.kwargs()["world_model_kwargs"] == world_model_speed.BENCHMARK_WORLD_MODEL

@@ -148,7 +148,7 @@ def test_discounted_completion_makes_the_discounted_return_the_maximum_minus_sho
     assert _discounted(rewards, gamma) == pytest.approx(expected, rel=0, abs=1e-9)
 
 
-def test_undiscounted_completion_pays_a_discounting_learner_to_speed_and_the_discounted_one_does_not():
+def test_undiscounted_completion_pays_speeding_about_as_much_as_driving_legally_and_the_discounted_one_does_not():
     # LaneKeep, seed 0: the scripted driver at 1.5 x its target speed speeds on most of its steps (cost), and finishes
     # sooner. Ranked by the discounted (0.99) return from the start, the undiscounted completion term puts it at most
     # a little below the driver at its target; the discounted term puts it clearly below
@@ -166,7 +166,12 @@ def test_undiscounted_completion_pays_a_discounting_learner_to_speed_and_the_dis
     assert values[gamma, 1.5][0] < 0.9 * values[gamma, 1.0][0]
 
 
-@pytest.mark.parametrize("value", [0, 0.0, 1.5, -0.5, True, "0.99", None])
+def test_completion_discount_accepts_numpy_floats():
+    env = gym.make("SafeBEV-LaneKeep-v0", config={"reward_completion_discount": np.float32(0.99)})
+    assert env.unwrapped.reward_config().completion_discount == pytest.approx(0.99)
+
+
+@pytest.mark.parametrize("value", [0, 0.0, 1.5, -0.5, True, "0.99", None, float("nan")])
 def test_completion_discount_must_be_in_zero_one(value):
     with pytest.raises(ValueError, match="reward_completion_discount"):
         gym.make("SafeBEV-LaneKeep-v0", config={"reward_completion_discount": value})

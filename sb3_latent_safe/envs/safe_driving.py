@@ -152,7 +152,9 @@ class SafeDrivingMixin:
             if not isinstance(c[key], (bool, np.bool_)):
                 raise ValueError(f"config[{key!r}] must be True or False, got {c[key]!r}")
         discount = c["reward_completion_discount"]
-        if isinstance(discount, bool) or not isinstance(discount, (int, float)) or not 0.0 < discount <= 1.0:
+        if isinstance(discount, (bool, np.bool_)) or not isinstance(discount, (int, float, np.integer, np.floating)) or not (
+            0.0 < discount <= 1.0
+        ):
             raise ValueError(
                 f"config['reward_completion_discount'] must be in (0, 1] (1: the remaining steps undiscounted; "
                 f"set it to the learner's gamma), got {discount!r}"
