@@ -151,7 +151,8 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
     :param barrier_coef: ``beta`` of Eq. 12, the weight of ``L_b`` in the actor's loss (> 0; LatentPPO: 0)
     :param eta: margin ``eta`` of Eq. 9
     :param alpha: slope of the linear class-K function of the derivative condition, in (0, 1]
-    :param unsafe_threshold: a latent state is labelled unsafe when the cost head's probability exceeds this
+    :param unsafe_threshold: a latent state is labelled unsafe when the cost head's probability exceeds this (the
+        calibrated probability, ``LatentWorldModel.cost_probability``: ``cost_pos_weight`` does not move the labels)
     :param barrier_kwargs: ``net_arch`` and ``activation_fn`` of the barrier network
     :param _init_setup_model: build the networks now (SB3's ``load`` passes False)
     """
