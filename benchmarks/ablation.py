@@ -18,7 +18,9 @@ Stages (the issue's plan):
 
 Rows ending ``_disc`` train on the reward with the route-completion term discounted at the agent's gamma (env
 config ``reward_completion_discount``); every row is *evaluated* on the default reward, so the evaluation
-returns of all rows compare (DS, route completion and cost do not depend on the reward).
+returns of all rows compare (DS, route completion and cost do not depend on the reward). Rows with ``_spd`` observe
+one more BEV channel, the ego's speed over the speed limit (env config ``bev_speed_channel``), in training and in
+the evaluation.
 
 Per row: per seed the final training return (mean of the last 10 % of the curve), whether it collapsed (final <
 0.8 x its best trailing-1000-step window), the evaluation return, DS and route completion, and from the last
@@ -80,7 +82,7 @@ LEARNING_RATES = {"lr1e-4": 1e-4, "lr3e-5": 3e-5}
 def row_overrides(row: str) -> dict[str, Any]:
     """
     The overrides of :data:`BASE` that a row name spells:
-    ``<schedule>_<lr>[_<dist>][_<scale>][_b<coef>][_noslow][_disc][_cpw<weight>][_cal]``, e.g. ``s0.4_lr3e-5``,
+    ``<schedule>_<lr>[_<dist>][_<scale>][_b<coef>][_noslow][_disc][_spd][_cpw<weight>][_cal]``, e.g. ``s0.4_lr3e-5``,
     ``s0.4_lr3e-5_beta_minibatch``, ``s0.4_lr3e-5_b0.1``, ``s0.4_lr3e-5_disc_cpw10`` (``cpw``: the cost head's
     ``cost_pos_weight``).
     """
@@ -100,8 +102,8 @@ def row_overrides(row: str) -> dict[str, Any]:
     if rest[:1] and rest[0] in ("minibatch", "percentile", "none"):
         scale = rest.pop(0)
     for part in rest:
-        if part == "disc":
-            continue  # an env setting: row_env_config
+        if part in ("disc", "spd"):
+            continue  # env settings: row_env_config
         if part == "cal":
             # a marker, no override: the unsafe labels come from the calibrated cost probability, as they do since
             # cost_probability undid cost_pos_weight (0af6a1d); the _cpw rows without it ran before, on the head's own
@@ -120,12 +122,20 @@ def row_overrides(row: str) -> dict[str, Any]:
     return overrides
 
 
+def row_observation_config(row: str) -> dict[str, Any]:
+    """The env config keys of a row's observation, the same in training and evaluation: ``_spd`` appends the
+    speed channel (``bev_speed_channel``, sb3_latent_safe/envs/safe_driving.py)."""
+    return {"bev_speed_channel": True} if "spd" in row.split("_")[2:] else {}
+
+
 def row_env_config(row: str) -> dict[str, Any]:
-    """The env config keys a row sets beyond the frame size: ``_disc`` discounts the route-completion term at the
-    agent's gamma (``reward_completion_discount``, sb3_latent_safe/envs/reward.py)."""
+    """The env config keys a row trains with beyond the frame size: its observation keys, and ``_disc``, which
+    discounts the route-completion term at the agent's gamma (``reward_completion_discount``,
+    sb3_latent_safe/envs/reward.py)."""
+    config = row_observation_config(row)
     if "disc" in row.split("_")[2:]:
-        return {"reward_completion_discount": 0.99}
-    return {}
+        config["reward_completion_discount"] = 0.99
+    return config
 
 
 def stage_rows(stage: str, schedule: str, chosen: str) -> list[str]:
@@ -205,7 +215,8 @@ def evaluate_row(row: str, seed: int, args: Args) -> None:
         return
     folder = os.path.join(args.checkpoint_dir, row, learning_curves.run_name(ALGO, ENV_ID, seed))
     model = load_model(ALGO, os.path.join(folder, "model.zip"))
-    env = make_eval_env(ENV_ID, ALGO, model, env_kwargs=dict(config={"bev_size": args.bev_size}))
+    config = {"bev_size": args.bev_size, **row_observation_config(row)}
+    env = make_eval_env(ENV_ID, ALGO, model, env_kwargs=dict(config=config))
     records = [run_episode(model, env, s, deterministic=True) for s in args.eval_seeds]
     env.close()
     with open(path, "w") as file:

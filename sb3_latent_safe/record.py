@@ -24,7 +24,11 @@ from sb3_latent_safe.envs.scripted import RandomDriver, ScriptedDriver, ZeroDriv
 
 
 def side_by_side(bev: np.ndarray, debug: np.ndarray) -> np.ndarray:
-    """``bev`` (H, W, 3) scaled by an integer factor to at most the debug view's height, then both side by side."""
+    """``bev`` (H, W, C >= 3) scaled by an integer factor to at most the debug view's height, then both side by side.
+
+    Only the first three channels are shown (the RGB picture; ``bev_speed_channel`` appends a fourth).
+    """
+    bev = bev[..., :3]
     scale = max(1, debug.shape[0] // bev.shape[0])
     big = np.repeat(np.repeat(bev, scale, axis=0), scale, axis=1)
     height = max(big.shape[0], debug.shape[0])

@@ -310,11 +310,39 @@ def test_bad_action_is_rejected(action):
         ({"policy_frequency": 0}, "policy_frequency"),
         ({"observation": {"type": "Kinematics"}}, "observation"),
         ({"acceleration_range": (1.0, 2.0)}, "acceleration_range"),
+        ({"bev_speed_channel": 1}, "bev_speed_channel"),
     ],
 )
 def test_bad_config_is_named(config, match):
     with pytest.raises(ValueError, match=match):
         gym.make("SafeBEV-LaneKeep-v0", config=config)
+
+
+@pytest.mark.parametrize("mode", ["rgb", "semantic"])
+def test_speed_channel_reads_the_speed_over_the_limit(mode):
+    from sb3_latent_safe.envs.safe_driving import SPEED_LEVEL_AT_LIMIT
+
+    plain = gym.make("SafeBEV-LaneKeep-v0", config={"bev_size": 32, "bev_mode": mode})
+    env = gym.make("SafeBEV-LaneKeep-v0", config={"bev_size": 32, "bev_mode": mode, "bev_speed_channel": True})
+    channels = plain.observation_space.shape[-1]
+    assert env.observation_space.shape == (32, 32, channels + 1)
+    frame, _ = plain.reset(seed=0)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == env.observation_space.shape and obs.dtype == np.uint8
+    np.testing.assert_array_equal(obs[..., :channels], frame)  # the picture itself is unchanged
+    u = env.unwrapped
+    full_throttle = np.array([1.0, 0.0])
+    levels = []
+    for _ in range(25):
+        obs, _, terminated, truncated, info = env.step(ScriptedDriver(env)() * np.array([0.0, 1.0]) + full_throttle)
+        assert np.all(obs[..., -1] == obs[0, 0, -1])  # one uniform plane
+        limit = u.vehicle.lane.speed_limit
+        expected = min(255, round(SPEED_LEVEL_AT_LIMIT * max(0.0, u._route_state.speed_along) / limit))
+        assert obs[0, 0, -1] == expected
+        levels.append(int(obs[0, 0, -1]))
+        if terminated or truncated:
+            break
+    assert levels == sorted(levels) and levels[-1] > SPEED_LEVEL_AT_LIMIT  # it speeds up past the limit
 
 
 def test_semantic_mode_and_size():

@@ -42,6 +42,8 @@ SOLID_LINES = (LineType.CONTINUOUS, LineType.CONTINUOUS_LINE)
 # beyond a test's bound by _SLACK metres, so rounding differences of the vectorised arithmetic cannot change a result.
 _PREFILTER_MIN_USERS = 6
 _SLACK = 1e-6
+#: Value of the ``bev_speed_channel`` plane when the ego drives exactly at the speed limit (255 at 1.5 x the limit).
+SPEED_LEVEL_AT_LIMIT = 170
 
 # Our configuration keys and defaults. Every key is documented here; reward and cost keys are the fields of
 # RewardConfig / CostConfig with a "reward_" / "cost_" prefix.
@@ -50,6 +52,10 @@ SAFE_DRIVING_DEFAULTS: dict[str, Any] = {
     "bev_metres_per_pixel": 0.8,
     "bev_ego_row_fraction": 0.75,  # ego at 3/4 of the height: it sees mostly ahead
     "bev_mode": "rgb",  # "rgb" (H, W, 3) or "semantic" (one channel per layer)
+    # Append one uniform channel holding the ego's speed along its lane over the lane's speed limit (SPEED_LEVEL_AT_LIMIT
+    # at the limit, 255 from 1.5x): a measurement the BEV cannot show at 1.6 m/px, where 12 and 13 m/s differ by 0.1 px
+    # per step. Off by default: it changes the observation space.
+    "bev_speed_channel": False,
     "steering_range": 0.15,  # [rad], action[1] = +-1 maps to +-steering_range
     "acceleration_range": (-4.0, 4.0),  # [m/s^2], action[0] = -1 / +1; symmetric so that action 0 coasts
     "policy_frequency": 5,  # [Hz]
@@ -75,7 +81,9 @@ class BEVObservation(ObservationType):
         self.rasteriser = BEVRasteriser(env.bev_config())
 
     def space(self) -> spaces.Box:
-        return spaces.Box(0, 255, shape=self.rasteriser.observation_shape, dtype=np.uint8)
+        height, width, channels = self.rasteriser.observation_shape
+        channels += 1 if self.env.config["bev_speed_channel"] else 0
+        return spaces.Box(0, 255, shape=(height, width, channels), dtype=np.uint8)
 
     def observe(self) -> np.ndarray:
         return self.env._render_bev(self.rasteriser)
@@ -148,7 +156,7 @@ class SafeDrivingMixin:
                 f"config['simulation_frequency'] ({c['simulation_frequency']}) must be a multiple of "
                 f"config['policy_frequency'] ({c['policy_frequency']})"
             )
-        for key in ("reward_completion_bonus", "start_spread"):
+        for key in ("reward_completion_bonus", "start_spread", "bev_speed_channel"):
             if not isinstance(c[key], (bool, np.bool_)):
                 raise ValueError(f"config[{key!r}] must be True or False, got {c[key]!r}")
         discount = c["reward_completion_discount"]
@@ -510,7 +518,16 @@ class SafeDrivingMixin:
             actors, kinds = np.zeros((0, 5)), np.zeros((0,), dtype=np.int64)
         lights = self.traffic_lights
         stop_lines = np.array([[*light.segment(), light.state] for light in lights], dtype=np.float64) if lights else None
-        return rasteriser.render(ego.position, ego.heading, ego.LENGTH, ego.WIDTH, actors, kinds, stop_lines)
+        frame = rasteriser.render(ego.position, ego.heading, ego.LENGTH, ego.WIDTH, actors, kinds, stop_lines)
+        if not self.config["bev_speed_channel"]:
+            return frame
+        state = self._route_state
+        limit = state.lane.speed_limit if state.lane.speed_limit is not None else 20.0
+        level = min(255.0, round(SPEED_LEVEL_AT_LIMIT * max(0.0, state.speed_along) / limit))
+        out = np.empty(frame.shape[:2] + (frame.shape[2] + 1,), dtype=np.uint8)
+        out[..., :-1] = frame
+        out[..., -1] = int(level)
+        return out
 
 
 def _tailgating(speed: float, gap: float, lead_kind: str | None, cc: CostConfig) -> bool:
