@@ -54,6 +54,16 @@ def test_disc_rows_change_the_env_and_nothing_else(monkeypatch):
     assert "--env-config" not in ablation.learning_curves_argv("s0.4_lr3e-5", 0, ablation.parse_args([]))
 
 
+def test_spd_rows_add_the_speed_channel_to_training_and_evaluation(monkeypatch):
+    monkeypatch.syspath_prepend(BENCHMARKS)
+    ablation = pytest.importorskip("ablation")
+    assert ablation.row_overrides("s0.4_lr3e-5_disc_spd") == ablation.row_overrides("s0.4_lr3e-5")
+    assert ablation.row_env_config("s0.4_lr3e-5_disc_spd") == {"bev_speed_channel": True, "reward_completion_discount": 0.99}
+    # the evaluation env gets the observation keys only: it is scored on the default reward
+    assert ablation.row_observation_config("s0.4_lr3e-5_disc_spd") == {"bev_speed_channel": True}
+    assert ablation.row_observation_config("s0.4_lr3e-5_disc") == {}
+
+
 def test_trainmix_benchmark_preset_builds_the_benchmark_model(monkeypatch):
     monkeypatch.syspath_prepend(BENCHMARKS)
     monkeypatch.setattr(sys, "argv", ["learning_curves.py"])
