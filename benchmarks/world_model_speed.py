@@ -52,7 +52,6 @@ BENCHMARK_WORLD_MODEL = dict(
     head_hidden_size=64,
     head_layers=2,
     learning_rate=1e-3,
-    cost_pos_weight=10.0,
 )
 
 #: glibc malloc settings that keep freed large blocks for reuse instead of returning them to the kernel (no fresh

@@ -73,7 +73,7 @@ def test_trainmix_benchmark_preset_builds_the_benchmark_model(monkeypatch):
     model = LatentSWPPO("BEVPolicy", env, device="cpu", **TRAINMIX_BENCHMARK.kwargs())
     assert env.observation_space.shape == (64, 64, 3)
     assert tuple(model.policy.world_model.config.encoder_channels) == (16, 32, 64, 128)
-    assert model.policy.world_model.config.cost_pos_weight == 10.0
+    assert model.policy.world_model.config.cost_pos_weight == 1.0
     assert model.batch_size == 3840 and model.n_epochs == 1 and model.learning_rate == 3e-5
     env.close()
 

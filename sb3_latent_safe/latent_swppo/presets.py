@@ -9,8 +9,10 @@ advantage scale and slow critic are LatentSWPPO's defaults, which the same ablat
 
 ``TRAINMIX_BENCHMARK`` is the configuration of the TrainMix learning curves (``benchmarks/learning_curves.py``'s
 default ``--latent-kwargs``, for LatentSWPPO and LatentPPO alike; results in
-``benchmarks/results/learning_curves_30k/``): 64 px frames, a four-layer encoder, the same update schedule, and a
-cost head weighted towards the rare unsafe steps (``cost_pos_weight`` 10).
+``benchmarks/results/learning_curves_30k_cpw1/`` for the latent agents): 64 px frames, a four-layer encoder and the
+same update schedule. Its cost head is unweighted (``cost_pos_weight`` 1): at 10 the agents crawled or braked to a
+stop, on LaneKeep (3 of 4 seeds) and on TrainMix (seed 0, final return 20.8 against 52.4 at 1;
+docs/latent_swppo.md, "TrainMix, 30k").
 """
 
 from __future__ import annotations
@@ -101,7 +103,6 @@ TRAINMIX_BENCHMARK = Preset(
             head_hidden_size=64,
             head_layers=2,
             learning_rate=1e-3,
-            cost_pos_weight=10.0,
         ),
         policy_kwargs=dict(net_arch=[64, 64]),
         barrier_kwargs=dict(net_arch=[64, 64]),
