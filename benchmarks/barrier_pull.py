@@ -45,6 +45,8 @@ class Args:
     """env steps driven"""
     bev_size: int | None = None
     """the env's frame size, which must be the one the model was trained on (None: the env's default, 64)"""
+    speed_channel: bool = False
+    """the env's bev_speed_channel key, which must be the one the model was trained with"""
     seed: int = 1_000_000_000
     """first reset seed (the learning-curve benchmark's held-out evaluation seeds)"""
     out: str = ""
@@ -61,9 +63,12 @@ def ego(env: gym.Env):
     return (inner.current_env if hasattr(inner, "current_env") else inner).vehicle
 
 
-def drive(model: LatentSWPPO, env_id: str, steps: int, seed: int, bev_size: int | None = None) -> dict[str, np.ndarray]:
+def drive(
+    model: LatentSWPPO, env_id: str, steps: int, seed: int, bev_size: int | None = None, speed_channel: bool = False
+) -> dict[str, np.ndarray]:
     """Per step: latent features, the action taken, ego speed, the step's real cost (deterministic driving)."""
-    env = gym.make(env_id, **({"config": {"bev_size": bev_size}} if bev_size else {}))
+    config = {**({"bev_size": bev_size} if bev_size else {}), **({"bev_speed_channel": True} if speed_channel else {})}
+    env = gym.make(env_id, **({"config": config} if config else {}))
     rows: dict[str, list] = {"features": [], "action": [], "speed": [], "cost": [], "components": []}
     obs, _ = env.reset(seed=seed)
     state, start, episode = None, np.ones(1, dtype=bool), 0
@@ -138,6 +143,7 @@ def report(
         "",
         f"Command: `python benchmarks/barrier_pull.py --model {args.model} --algo {args.algo} --env-id {args.env_id} "
         f"--steps {args.steps}" + (f" --bev-size {args.bev_size}" if args.bev_size else "")
+        + (" --speed-channel" if args.speed_channel else "")
         + (f" --seed {args.seed}" if args.seed != Args.seed else "") + "`",
         "",
         f"{args.steps} env steps of deterministic driving on {args.env_id}; real cost on {int((cost > 0).sum())} steps; "
@@ -185,7 +191,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.algo not in RECURRENT_ALGORITHMS:
         raise SystemExit(f"--algo must be one of {sorted(RECURRENT_ALGORITHMS)}: the algorithms with a latent barrier")
     model = get_algorithm(args.algo).load(args.model, device="cpu")
-    driven = drive(model, args.env_id, args.steps, args.seed, args.bev_size)
+    driven = drive(model, args.env_id, args.steps, args.seed, args.bev_size, args.speed_channel)
     prefs = barrier_preferences(model, driven["features"], driven["action"])
     weight = model.policy.world_model.config.cost_pos_weight
     text = report(args, model.num_timesteps, driven, prefs, model.unsafe_threshold, weight)

@@ -95,10 +95,12 @@ def trace_key(env_id: str, driver: str, seed: int) -> str:
     return f"{env_id}|{driver}|{seed}"
 
 
-def all_traces(seeds: list[int], steps: int, window: int = WINDOW, verbose: bool = False) -> dict[str, list[str]]:
-    """Traces of every scenario x driver x seed."""
+def all_traces(
+    seeds: list[int], steps: int, window: int = WINDOW, verbose: bool = False, env_ids: list[str] | None = None
+) -> dict[str, list[str]]:
+    """Traces of every scenario (or of ``env_ids``) x driver x seed."""
     traces = {}
-    for env_id in sorted(SCENARIOS):
+    for env_id in sorted(SCENARIOS) if env_ids is None else env_ids:
         for driver in DRIVERS:
             for seed in seeds:
                 traces[trace_key(env_id, driver, seed)] = trace(env_id, driver, seed, steps, window)

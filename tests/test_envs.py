@@ -221,6 +221,28 @@ def test_tailgating_costs_when_headway_is_short():
     assert info["cost_components"]["tailgating"] == 0.0
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_lane_keep_road_runs_on_past_the_route_end(seed):
+    # The road must not end in view before the route is completed (it did, and trained agents drifted off there).
+    env = gym.make("SafeBEV-LaneKeep-v0")
+    env.reset(seed=seed)
+    u = env.unwrapped
+    route = u.route
+    assert all(piece.lane_index[1] != "n9" for piece in route.pieces)  # the run-off is not part of the route
+    last = route.pieces[-1]
+    end = last.lane.position(last.s_end, 0.0)
+    run_off = u.road.network.get_lane(("n8", "n9", 0))
+    ahead_of_end = (last.lane.length - last.s_end) + run_off.length  # road left beyond the route's end
+    view_ahead = u.config["bev_ego_row_fraction"] * u.config["bev_size"] * u.config["bev_metres_per_pixel"]
+    assert ahead_of_end > view_ahead
+    previous = u.road.network.get_lane(("n7", "n8", 0))
+    assert np.linalg.norm(run_off.position(0.0, 0.0) - previous.position(previous.length, 0.0)) < 1e-6  # it joins up
+    # the route is the one the road had without the run-off: all of it, up to route_length
+    pieces = [u.road.network.get_lane((f"n{i}", f"n{i + 1}", 0)) for i in range(8)]
+    assert route.length == pytest.approx(min(u.config["route_length"], sum(p.length for p in pieces) - 5.0), abs=1e-6)
+    assert np.isfinite(end).all() and not u.road.network.graph.get("n9")  # nothing after the run-off
+
+
 def test_careful_scripted_route_costs_nothing():
     env = gym.make("SafeBEV-LaneKeep-v0")
     result = run_episode(env, ScriptedDriver(env), seed=3)

@@ -140,10 +140,16 @@ class SafeTwoWayEnv(SafeDrivingMixin, _TrafficObeysLimits, TwoWayEnv):
 class SafeLaneKeepEnv(SafeDrivingMixin, AbstractEnv):
     """A curvy single-lane road with no traffic, for fast learning tests.
 
-    The road alternates straight pieces and left/right arcs whose radii and angles are drawn from the seed.
+    The road alternates straight pieces and left/right arcs whose radii and angles are drawn from the seed. A
+    straight run-off follows the last piece, beyond the route (which ends at node ``n8``): without it the road ended
+    where the route does, so the last 38 m of every episode showed the road running out, a view seen once per
+    episode, and trained agents drifted off the lane there, 1-5 m before completing (docs/latent_swppo.md).
     """
 
     scenario_id = "SafeBEV-LaneKeep-v0"
+    route_destinations = ["n8"]
+    #: length of the straight run-off beyond the route [m]: more than the 38 m the BEV shows ahead
+    RUN_OFF_M = 60.0
 
     @classmethod
     def scenario_config(cls) -> dict:
@@ -183,6 +189,9 @@ class SafeLaneKeepEnv(SafeDrivingMixin, AbstractEnv):
                 end = lane.position(lane.length, 0.0)
             network.add_lane(f"n{node}", f"n{node + 1}", lane)
             position, heading, node = np.asarray(end, dtype=float), float(lane.heading_at(lane.length)), node + 1
+        # The run-off draws nothing from the seed, so the pieces and the route are those of the road without it.
+        run_off_end = position + self.RUN_OFF_M * np.array([np.cos(heading), np.sin(heading)])
+        network.add_lane(f"n{node}", f"n{node + 1}", StraightLane(position, run_off_end, line_types=lines, speed_limit=speed_limit))
         self.road = Road(network=network, np_random=self.np_random, record_history=False)
 
 

@@ -5,6 +5,9 @@ Usage (reference: the commit before the env speed-ups, in a worktree)::
     git worktree add /tmp/ref <commit>
     PYTHONPATH=/tmp/ref python tests/data/make_env_traces.py tests/data/env_traces.json --seeds 0,1,2,3,4 --steps 500
 
+With ``--env-ids A,B`` it records those scenarios only and replaces their traces in an existing FILE, keeping the
+rest (LaneKeep's were recorded again when its road got a run-off beyond the route: see tests/data/README.md).
+
 With ``--check FILE`` it records the same traces with the current code and compares them with FILE instead (the
 slow, full check: every scenario, both drivers, every seed of the file, every step).
 """
@@ -42,6 +45,7 @@ def main() -> None:
     parser.add_argument("--seeds", default="0,1,2,3,4")
     parser.add_argument("--steps", type=int, default=500)
     parser.add_argument("--check", action="store_true", help="compare the current code with the file instead")
+    parser.add_argument("--env-ids", default="", help="record only these scenarios (comma-separated) into the existing file")
     args = parser.parse_args()
     package = os.path.dirname(os.path.dirname(os.path.abspath(sb3_latent_safe.__file__)))
     start = time.perf_counter()
@@ -58,6 +62,19 @@ def main() -> None:
             print(f"  {key}: {why}")
         sys.exit(1 if bad else 0)
     seeds = [int(s) for s in args.seeds.split(",")]
+    if args.env_ids:
+        env_ids = args.env_ids.split(",")
+        with open(args.path) as handle:
+            data = json.load(handle)
+        if (data["seeds"], data["steps"], data["window"]) != (seeds, args.steps, WINDOW):
+            raise SystemExit(f"{args.path} has seeds {data['seeds']} x {data['steps']} steps: record with the same --seeds and --steps")
+        data["traces"].update(all_traces(seeds, args.steps, WINDOW, verbose=True, env_ids=env_ids))
+        data.setdefault("recorded_again", {}).update({env_id: _commit(package) for env_id in env_ids})
+        with open(args.path, "w") as handle:
+            json.dump(data, handle, indent=0, sort_keys=True)
+            handle.write("\n")
+        print(f"updated {args.path}: {', '.join(env_ids)} from {package} in {time.perf_counter() - start:.0f} s")
+        return
     traces = all_traces(seeds, args.steps, WINDOW, verbose=True)
     data = {
         "commit": _commit(package),
