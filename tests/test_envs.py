@@ -243,6 +243,22 @@ def test_lane_keep_road_runs_on_past_the_route_end(seed):
     assert np.isfinite(end).all() and not u.road.network.graph.get("n9")  # nothing after the run-off
 
 
+def test_route_end_marker_widens_the_route_at_its_end_only():
+    def route_pixels(marker, metres_before_end):
+        env = gym.make("SafeBEV-LaneKeep-v0", config={"bev_size": 32, "bev_route_end_marker": marker})
+        obs, _ = env.reset(seed=2)
+        drive, u = ScriptedDriver(env), env.unwrapped
+        while u._route_state.progress_m < u.route.length - metres_before_end:
+            obs, _, terminated, truncated, _ = env.step(drive())
+            assert not (terminated or truncated)
+        return int((obs[..., 1] == 80).sum())  # the route level of the RGB route channel
+
+    assert route_pixels(6.0, 20.0) > route_pixels(0.0, 20.0) + 6  # 6 m x a 4 m lane is about 9 px at 1.6 m/px
+    assert route_pixels(6.0, 200.0) == route_pixels(0.0, 200.0)  # out of view, nothing changes
+    with pytest.raises(ValueError, match="route_end_marker"):
+        gym.make("SafeBEV-LaneKeep-v0", config={"bev_route_end_marker": -1.0})
+
+
 def test_careful_scripted_route_costs_nothing():
     env = gym.make("SafeBEV-LaneKeep-v0")
     result = run_episode(env, ScriptedDriver(env), seed=3)

@@ -62,6 +62,8 @@ def test_spd_rows_add_the_speed_channel_to_training_and_evaluation(monkeypatch):
     # the evaluation env gets the observation keys only: it is scored on the default reward
     assert ablation.row_observation_config("s0.4_lr3e-5_disc_spd") == {"bev_speed_channel": True}
     assert ablation.row_observation_config("s0.4_lr3e-5_disc") == {}
+    assert ablation.row_observation_config("s0.4_lr3e-5_end6") == {"bev_route_end_marker": 6.0}
+    assert ablation.row_overrides("s0.4_lr3e-5_end6") == ablation.row_overrides("s0.4_lr3e-5")
 
 
 def test_trainmix_benchmark_preset_builds_the_benchmark_model(monkeypatch):

@@ -130,6 +130,9 @@ class BEVConfig:
         (an integer >= 1).
     :param box_dilation_px: every dynamic box (actors, ego, stop lines) grows by this many output
         pixels on each side, so small or rotated boxes never thin out to one pixel (>= 0).
+    :param route_end_marker_m: the last this many metres of the route are drawn the full lane width in the route
+        layer, a destination the picture shows (the route line alone is about one pixel wide at 32 px); 0 draws
+        none (>= 0).
     """
 
     size: int = 64
@@ -139,6 +142,7 @@ class BEVConfig:
     route_width_m: float = 1.6
     static_oversample: int = 2
     box_dilation_px: float = 0.5
+    route_end_marker_m: float = 0.0
 
     def __post_init__(self) -> None:
         if not _is_int(self.size) or self.size < 8:
@@ -155,6 +159,8 @@ class BEVConfig:
             raise ValueError(f"BEVConfig.static_oversample must be an integer >= 1, got {self.static_oversample!r}")
         if not _is_real(self.box_dilation_px) or not self.box_dilation_px >= 0:
             raise ValueError(f"BEVConfig.box_dilation_px must be a finite number >= 0, got {self.box_dilation_px!r}")
+        if not _is_real(self.route_end_marker_m) or not self.route_end_marker_m >= 0:
+            raise ValueError(f"BEVConfig.route_end_marker_m must be a finite number >= 0 [m], got {self.route_end_marker_m!r}")
 
 
 def _is_int(value: Any) -> bool:
@@ -340,6 +346,13 @@ class BEVRasteriser:
                 continue
             s = self._chunk_samples(lane, min(s_a, s_b), max(s_a, s_b))
             groups.append((_BIT_ROUTE, self._band(lane, s, (0.0, -route_half), (0.0, route_half))))
+        marker = float(self.config.route_end_marker_m)
+        if marker > 0 and route:
+            # on the last piece only: a marker longer than that piece is cut at its start
+            lane, s_a, s_b = route[-1][0], float(route[-1][1]), float(route[-1][2])
+            lo, hi = (max(s_a, s_b - marker), s_b) if s_b >= s_a else (s_b, min(s_a, s_b + marker))
+            if hi > lo:
+                groups.append((_BIT_ROUTE, self._band(lane, self._chunk_samples(lane, lo, hi), (-1.0, 0.0), (1.0, 0.0))))
         self._index_polygons(groups)
         self._has_map = True
 

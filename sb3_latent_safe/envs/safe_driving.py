@@ -56,6 +56,9 @@ SAFE_DRIVING_DEFAULTS: dict[str, Any] = {
     # at the limit, 255 from 1.5x): a measurement the BEV cannot show at 1.6 m/px, where 12 and 13 m/s differ by 0.1 px
     # per step. Off by default: it changes the observation space.
     "bev_speed_channel": False,
+    # Draw the last this many metres of the route the full lane width (0: none), so the picture shows where the route,
+    # and the route-completion term, ends. Off by default: it changes the observation.
+    "bev_route_end_marker": 0.0,
     "steering_range": 0.15,  # [rad], action[1] = +-1 maps to +-steering_range
     "acceleration_range": (-4.0, 4.0),  # [m/s^2], action[0] = -1 / +1; symmetric so that action 0 coasts
     "policy_frequency": 5,  # [Hz]
@@ -181,6 +184,7 @@ class SafeDrivingMixin:
             metres_per_pixel=c["bev_metres_per_pixel"],
             ego_row_fraction=c["bev_ego_row_fraction"],
             mode=c["bev_mode"],
+            route_end_marker_m=c["bev_route_end_marker"],
         )
 
     def reward_config(self) -> RewardConfig:
