@@ -191,7 +191,8 @@ class SafeLaneKeepEnv(SafeDrivingMixin, AbstractEnv):
             position, heading, node = np.asarray(end, dtype=float), float(lane.heading_at(lane.length)), node + 1
         # The run-off draws nothing from the seed, so the pieces and the route are those of the road without it.
         run_off_end = position + self.RUN_OFF_M * np.array([np.cos(heading), np.sin(heading)])
-        network.add_lane(f"n{node}", f"n{node + 1}", StraightLane(position, run_off_end, line_types=lines, speed_limit=speed_limit))
+        run_off = StraightLane(position, run_off_end, line_types=lines, speed_limit=speed_limit)
+        network.add_lane(f"n{node}", f"n{node + 1}", run_off)
         self.road = Road(network=network, np_random=self.np_random, record_history=False)
 
 

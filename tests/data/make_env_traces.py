@@ -67,7 +67,9 @@ def main() -> None:
         with open(args.path) as handle:
             data = json.load(handle)
         if (data["seeds"], data["steps"], data["window"]) != (seeds, args.steps, WINDOW):
-            raise SystemExit(f"{args.path} has seeds {data['seeds']} x {data['steps']} steps: record with the same --seeds and --steps")
+            raise SystemExit(
+                f"{args.path} has seeds {data['seeds']} x {data['steps']} steps: record with the same --seeds and --steps"
+            )
         data["traces"].update(all_traces(seeds, args.steps, WINDOW, verbose=True, env_ids=env_ids))
         data.setdefault("recorded_again", {}).update({env_id: _commit(package) for env_id in env_ids})
         with open(args.path, "w") as handle:
