@@ -104,7 +104,7 @@ def row_overrides(row: str) -> dict[str, Any]:
         scale = rest.pop(0)
     for part in rest:
         if part in ("disc", "spd") or part.startswith("end"):
-            continue  # env settings: row_env_config
+            continue  # env settings: row_env_config (which checks end<m>)
         if part == "cal":
             # a marker, no override: the unsafe labels come from the calibrated cost probability, as they do since
             # cost_probability undid cost_pos_weight (0af6a1d); the _cpw rows without it ran before, on the head's own
@@ -131,7 +131,13 @@ def row_observation_config(row: str) -> dict[str, Any]:
     config: dict[str, Any] = {"bev_speed_channel": True} if "spd" in parts else {}
     for part in parts:
         if part.startswith("end"):
-            config["bev_route_end_marker"] = float(part[3:])
+            try:
+                metres = float(part[3:])
+            except ValueError:
+                metres = float("nan")
+            if not metres > 0:
+                raise ValueError(f"row {row!r}: part {part!r} must be end<metres>, metres > 0, e.g. end6")
+            config["bev_route_end_marker"] = metres
     return config
 
 
@@ -187,6 +193,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
 
 def learning_curves_argv(row: str, seed: int, args: Args) -> list[str]:
     latent_kwargs = {**BASE, **row_overrides(row)}
+    row_env_config(row)  # refuses a malformed env part before anything runs
     return [
         "--env-id", ENV_ID,
         "--algos", ALGO,

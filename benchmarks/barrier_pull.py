@@ -69,6 +69,12 @@ def drive(
     """Per step: latent features, the action taken, ego speed, the step's real cost (deterministic driving)."""
     config = {**({"bev_size": bev_size} if bev_size else {}), **({"bev_speed_channel": True} if speed_channel else {})}
     env = gym.make(env_id, **({"config": config} if config else {}))
+    wanted, got = model.observation_space.shape, env.observation_space.shape
+    if sorted(wanted) != sorted(got):  # the model's space may be channel-first
+        env.close()
+        raise SystemExit(
+            f"the model observes {wanted}, the env gives {got}: pass the --bev-size and --speed-channel it was trained with"
+        )
     rows: dict[str, list] = {"features": [], "action": [], "speed": [], "cost": [], "components": []}
     obs, _ = env.reset(seed=seed)
     state, start, episode = None, np.ones(1, dtype=bool), 0

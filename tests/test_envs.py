@@ -255,8 +255,9 @@ def test_route_end_marker_widens_the_route_at_its_end_only():
 
     assert route_pixels(6.0, 20.0) > route_pixels(0.0, 20.0) + 6  # 6 m x a 4 m lane is about 9 px at 1.6 m/px
     assert route_pixels(6.0, 200.0) == route_pixels(0.0, 200.0)  # out of view, nothing changes
-    with pytest.raises(ValueError, match="route_end_marker"):
-        gym.make("SafeBEV-LaneKeep-v0", config={"bev_route_end_marker": -1.0})
+    for bad in (-1.0, float("nan"), "6", True):
+        with pytest.raises(ValueError, match="bev_route_end_marker"):
+            gym.make("SafeBEV-LaneKeep-v0", config={"bev_route_end_marker": bad})
 
 
 def test_careful_scripted_route_costs_nothing():

@@ -645,7 +645,10 @@ LEARN_SEEDS = (
     [int(os.environ["LATENT_SWPPO_LEARN_SEED"])]
     if "LATENT_SWPPO_LEARN_SEED" in os.environ
     else [
-        pytest.param(seed, marks=pytest.mark.xfail(strict=False, reason=f"known miss, seed {seed}: {why}"))
+        # raises=AssertionError: only a missed bar is the known miss; a crash still fails
+        pytest.param(
+            seed, marks=pytest.mark.xfail(raises=AssertionError, strict=False, reason=f"known miss, seed {seed}: {why}")
+        )
         for seed, why in _KNOWN_MISSES.items()
     ]
 )

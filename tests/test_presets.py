@@ -64,6 +64,9 @@ def test_spd_rows_add_the_speed_channel_to_training_and_evaluation(monkeypatch):
     assert ablation.row_observation_config("s0.4_lr3e-5_disc") == {}
     assert ablation.row_observation_config("s0.4_lr3e-5_end6") == {"bev_route_end_marker": 6.0}
     assert ablation.row_overrides("s0.4_lr3e-5_end6") == ablation.row_overrides("s0.4_lr3e-5")
+    for bad in ("s0.4_lr3e-5_end", "s0.4_lr3e-5_endx", "s0.4_lr3e-5_end0"):
+        with pytest.raises(ValueError, match="end<metres>"):
+            ablation.learning_curves_argv(bad, 0, ablation.parse_args([]))
 
 
 def test_trainmix_benchmark_preset_builds_the_benchmark_model(monkeypatch):

@@ -45,7 +45,7 @@ default: &latent_cpu
     head_hidden_size: 64
     head_layers: 2
     learning_rate: 0.001
-    cost_pos_weight: 1.0  # 10 made the agents crawl (docs/latent_swppo.md, "TrainMix, 30k")
+    cost_pos_weight: 1.0  # 10 made the agents crawl (docs/latent_swppo.md, "Safety on LaneKeep")
   policy_kwargs: "dict(net_arch=[64, 64])"
   barrier_kwargs:
     net_arch: [64, 64]

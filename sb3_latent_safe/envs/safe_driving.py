@@ -175,6 +175,13 @@ class SafeDrivingMixin:
             raise ValueError(f"config['acceleration_range'] must be (negative, positive), got {c['acceleration_range']!r}")
         if not 0 < c["initial_speed_ratio"] <= 1.5:
             raise ValueError(f"config['initial_speed_ratio'] must be in (0, 1.5], got {c['initial_speed_ratio']!r}")
+        marker = c["bev_route_end_marker"]
+        if isinstance(marker, (bool, np.bool_)) or not isinstance(marker, (int, float, np.integer, np.floating)) or not (
+            np.isfinite(marker) and marker >= 0
+        ):
+            raise ValueError(
+                f"config['bev_route_end_marker'] must be a finite number of metres >= 0 (0: none), got {marker!r}"
+            )
         self.bev_config()  # BEVConfig validates size, mode and fraction
 
     def bev_config(self) -> BEVConfig:

@@ -12,7 +12,7 @@ default ``--latent-kwargs``, for LatentSWPPO and LatentPPO alike; results in
 ``benchmarks/results/learning_curves_30k_cpw1/`` for the latent agents): 64 px frames, a four-layer encoder and the
 same update schedule. Its cost head is unweighted (``cost_pos_weight`` 1): at 10 the agents crawled or braked to a
 stop, on LaneKeep (3 of 4 seeds) and on TrainMix (seed 0, final return 20.8 against 52.4 at 1;
-docs/latent_swppo.md, "TrainMix, 30k").
+docs/latent_swppo.md, "Safety on LaneKeep").
 """
 
 from __future__ import annotations
