@@ -343,12 +343,15 @@ def load_checkpoint(folder: str, algo: str, args: Args, seed: int) -> tuple[Base
 
 
 class CurveLogger(BaseCallback):
-    """Append a CSV row every ``log_every`` env steps and checkpoint every ``checkpoint_every`` (module docstring)."""
+    """Append a CSV row every ``log_every`` env steps and checkpoint every ``checkpoint_every`` (module docstring).
+
+    Each row opens ``csv_path``, appends and closes it, so a row is never written into a file that something else
+    (a git checkout, a stash) has replaced since the run started.
+    """
 
     def __init__(
         self,
-        writer: csv.DictWriter,
-        file,
+        csv_path: str,
         algo: str,
         env_id: str,
         seed: int,
@@ -359,7 +362,7 @@ class CurveLogger(BaseCallback):
         state: dict[str, Any] | None = None,
     ):
         super().__init__()
-        self.writer, self.file = writer, file
+        self.csv_path = csv_path
         self.algo, self.env_id, self.seed, self.log_every = algo, env_id, seed, log_every
         self.checkpoint_every = checkpoint_every
         self.checkpoint_folder = checkpoint_folder
@@ -410,8 +413,16 @@ class CurveLogger(BaseCallback):
             save_checkpoint(self.checkpoint_folder, self.model, self.state(), self.checkpoint_replay_buffer)
 
     def write(self) -> None:
-        self.writer.writerow(
-            dict(
+        new = not os.path.exists(self.csv_path) or os.path.getsize(self.csv_path) == 0
+        with open(self.csv_path, "a", newline="") as file:
+            writer = csv.DictWriter(file, COLUMNS)
+            if new:
+                writer.writeheader()
+            writer.writerow(self._row())
+        self.returns, self.costs = [], []
+
+    def _row(self) -> dict[str, Any]:
+        return dict(
                 algo=self.algo,
                 env=self.env_id,
                 seed=self.seed,
@@ -421,9 +432,6 @@ class CurveLogger(BaseCallback):
                 ep_cost_mean=round(float(np.mean(self.costs)), 4) if self.costs else "",
                 cost_rate=round(self.total_cost / max(self.num_timesteps, 1), 5),
             )
-        )
-        self.file.flush()
-        self.returns, self.costs = [], []
 
 
 class Evaluator(EvalCallback):
@@ -729,37 +737,32 @@ def train_run(algo: str, seed: int, args: Args, path: str) -> None:
         # the update of a train() right after the checkpoint's step is not in the checkpoint: keep_updates_up_to
         diagnostics = DiagnosticsLogger(diagnostics_csv(path), int(state["env_steps"]), int(getattr(model, "_n_updates", 0)))
         print(f"{algo} seed {seed}: resuming at {model.num_timesteps} env steps", flush=True)
-    with open(path, "a", newline="") as file:
-        writer = csv.DictWriter(file, COLUMNS)
-        if file.tell() == 0:
-            writer.writeheader()
-        logger = CurveLogger(
-            writer,
-            file,
-            algo,
-            args.env_id,
-            seed,
-            args.log_every,
-            checkpoint_every,
-            folder,
-            args.checkpoint_replay_buffer,
-            state,
-        )
-        evaluator = None
-        if args.eval_every and remaining > 0:
-            # built as the training env is wrapped (VecTransposeImage for channel-last frames), RNGs untouched
-            eval_env = _without_rng_side_effects(lambda: model._wrap_env(make_eval_env(algo, args)))
-            evaluator = Evaluator(eval_env, args.eval_every, args.eval_episodes, folder, eval_csv(path), logger, state)
-            logger.evaluator = evaluator
-        if remaining > 0:
-            # the evaluator first: an evaluation due at a checkpoint's step is in that checkpoint's state
-            callbacks = [evaluator] if evaluator is not None else []
-            model.learn(remaining, callback=CallbackList([*callbacks, logger, diagnostics]), reset_num_timesteps=reset)
-            if evaluator is not None and evaluator.last_eval_step != model.num_timesteps:
-                evaluator.evaluate()  # the final model
-            if model.num_timesteps > logger.next_row - args.log_every:
-                logger.write()  # the last partial interval
-        save_checkpoint(folder, model, logger.state(), args.checkpoint_replay_buffer)  # the trained model
+    logger = CurveLogger(
+        path,
+        algo,
+        args.env_id,
+        seed,
+        args.log_every,
+        checkpoint_every,
+        folder,
+        args.checkpoint_replay_buffer,
+        state,
+    )
+    evaluator = None
+    if args.eval_every and remaining > 0:
+        # built as the training env is wrapped (VecTransposeImage for channel-last frames), RNGs untouched
+        eval_env = _without_rng_side_effects(lambda: model._wrap_env(make_eval_env(algo, args)))
+        evaluator = Evaluator(eval_env, args.eval_every, args.eval_episodes, folder, eval_csv(path), logger, state)
+        logger.evaluator = evaluator
+    if remaining > 0:
+        # the evaluator first: an evaluation due at a checkpoint's step is in that checkpoint's state
+        callbacks = [evaluator] if evaluator is not None else []
+        model.learn(remaining, callback=CallbackList([*callbacks, logger, diagnostics]), reset_num_timesteps=reset)
+        if evaluator is not None and evaluator.last_eval_step != model.num_timesteps:
+            evaluator.evaluate()  # the final model
+        if model.num_timesteps > logger.next_row - args.log_every:
+            logger.write()  # the last partial interval
+    save_checkpoint(folder, model, logger.state(), args.checkpoint_replay_buffer)  # the trained model
     model.get_env().close()
     if evaluator is not None:
         evaluator.eval_env.close()

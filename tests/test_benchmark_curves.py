@@ -377,3 +377,20 @@ def test_env_config_reaches_the_training_and_evaluation_envs(tmp_path, algo):
     default = learning_curves.make_env(algo, tiny_args(tmp_path, algo), 0)
     assert default.env_method("reward_config")[0].completion_discount == 1.0
     default.close()
+
+
+def test_curve_rows_land_in_the_file_at_the_path_even_after_it_was_replaced(tmp_path):
+    # A git checkout or stash replaces a tracked CSV under a running benchmark; rows written to an open handle then
+    # go to the unlinked file and are lost. Every row must reach whatever file is at the path now.
+    path = str(tmp_path / "run.csv")
+    logger = learning_curves.CurveLogger(path, "ppo", "SafeBEV-LaneKeep-v0", 0, log_every=100)
+    logger.num_timesteps = 100
+    logger.write()
+    with open(path + ".new", "w") as file, open(path) as old:
+        file.write(old.read())
+    os.replace(path + ".new", path)  # what git does to a checked-out file
+    logger.num_timesteps = 200
+    logger.write()
+    rows = learning_curves.read_rows(path)
+    assert [int(r["env_steps"]) for r in rows] == [100, 200]
+    assert tuple(rows[0]) == tuple(learning_curves.COLUMNS)
