@@ -21,8 +21,8 @@ import torch as th
 import tyro
 
 import sb3_latent_safe  # noqa: F401  (registers the ids)
+from sb3_latent_safe.algorithms import RECURRENT_ALGORITHMS, get_algorithm
 from sb3_latent_safe.envs.safe_driving import SPEED_LEVEL_AT_LIMIT
-from sb3_latent_safe.latent_swppo import LatentPPO, LatentSWPPO
 
 
 @dataclass
@@ -53,10 +53,11 @@ def parse_args(argv: list[str] | None = None) -> Args:
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
-    algo = {"latent_swppo": LatentSWPPO, "latent_ppo": LatentPPO}.get(args.algo)
-    if algo is None:
-        raise SystemExit(f"--algo must be latent_swppo or latent_ppo, got {args.algo!r}")
-    model = algo.load(args.model, device="cpu")
+    if args.algo not in RECURRENT_ALGORITHMS:
+        raise SystemExit(
+            f"--algo must be one of {sorted(RECURRENT_ALGORITHMS)} (a world model to imagine with), got {args.algo!r}"
+        )
+    model = get_algorithm(args.algo).load(args.model, device="cpu")
     config = {"bev_speed_channel": True, **({"bev_size": args.bev_size} if args.bev_size else {})}
     env = gym.make(args.env_id, config=config)
     if sorted(model.observation_space.shape) != sorted(env.observation_space.shape):
