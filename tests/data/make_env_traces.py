@@ -25,6 +25,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), os.p
 
 from env_traces import PORTABLE_NUMPY_ENV, WINDOW, all_traces, first_difference, numpy_is_portable  # noqa: E402
 
+from sb3_latent_safe.envs import SCENARIOS  # noqa: E402
+
 if not numpy_is_portable():  # numpy reads its CPU-feature switches at import: start again with them set
     os.execve(sys.executable, [sys.executable, *sys.argv], {**os.environ, **PORTABLE_NUMPY_ENV})
 
@@ -50,6 +52,8 @@ def main() -> None:
     package = os.path.dirname(os.path.dirname(os.path.abspath(sb3_latent_safe.__file__)))
     start = time.perf_counter()
     if args.check:
+        if args.env_ids:
+            raise SystemExit("--check compares every recorded trace: run it without --env-ids")
         with open(args.path) as handle:
             reference = json.load(handle)
         seeds = reference["seeds"]
@@ -64,6 +68,9 @@ def main() -> None:
     seeds = [int(s) for s in args.seeds.split(",")]
     if args.env_ids:
         env_ids = args.env_ids.split(",")
+        unknown = sorted(set(env_ids) - set(SCENARIOS))
+        if unknown:
+            raise SystemExit(f"--env-ids: unknown scenario ids {unknown}; the recorded ones are {sorted(SCENARIOS)}")
         with open(args.path) as handle:
             data = json.load(handle)
         if (data["seeds"], data["steps"], data["window"]) != (seeds, args.steps, WINDOW):
