@@ -83,6 +83,39 @@ def test_chunks_are_consecutive_and_never_cross_the_write_pointer():
     assert th.all(batch.actions[batch.is_first] == 0) and th.all(batch.rewards[batch.is_first] == 0)
 
 
+def test_recent_chunks_lie_in_the_newest_rows_and_a_zero_share_draws_as_before():
+    buffer = make_buffer(buffer_size=20)
+    for t in range(47):  # wrapped: rows t = 27 .. 46 are held
+        add_counted_step(buffer, t, is_first=t % 9 == 0)
+    np.random.seed(1)
+    plain = buffer.sample(64, 4)
+    np.random.seed(1)
+    zero_share = buffer.sample(64, 4, recent_fraction=0.0, recent_steps=6)
+    assert all(th.equal(a, b) for a, b in zip(plain, zero_share, strict=True))
+
+    np.random.seed(2)
+    batch = buffer.sample(400, 4, recent_fraction=0.25, recent_steps=6)
+    steps = batch.observations[:, :, 0, 0, 0].long()
+    assert th.all(steps[:, 1:] - steps[:, :-1] == 1)
+    uniform, recent = steps[:300], steps[300:]
+    # the recent chunks end within the newest 6 rows of their env (41 .. 46), both envs drawn, every such start
+    assert set(recent[:, 0].tolist()) == {41, 42, 43}
+    assert set(batch.observations[300:, 0, 1, 0, 0].tolist()) == {0, 1}
+    assert uniform[:, 0].min() == 27  # the rest still reach the oldest rows
+    # a window shorter than the chunk holds the newest chunk only
+    only_newest = buffer.sample(10, 4, recent_fraction=1.0, recent_steps=2).observations[:, 0, 0, 0, 0]
+    assert set(only_newest.tolist()) == {43}
+
+
+@pytest.mark.parametrize("fraction", [-0.1, 1.5])
+def test_recent_fraction_outside_zero_one_is_refused(fraction):
+    buffer = make_buffer()
+    for t in range(10):
+        add_counted_step(buffer, t, is_first=t == 0)
+    with pytest.raises(ValueError, match="recent_fraction must be in"):
+        buffer.sample(4, 4, recent_fraction=fraction)
+
+
 def test_sampling_needs_chunk_length_steps():
     buffer = make_buffer(buffer_size=20)
     for t in range(7):

@@ -575,12 +575,31 @@ def test_barrier_loss_function():
         ("world_model_kwargs", {"preset": "huge"}),
         ("world_model_kwargs", {"preset": WorldModelConfig(), "belief_sise": 10}),
         ("use_sde", True),
+        ("replay_recent_fraction", 1.5),
+        ("replay_recent_fraction", "half"),
+        ("replay_recent_steps", 0),
     ],
 )
 def test_bad_hyperparameters_name_the_argument(name, value):
     kwargs = {**TINY, name: value}
     with pytest.raises(ValueError, match=name):
         LatentSWPPO("BEVPolicy", lanekeep(), **kwargs)
+
+
+def test_recent_replay_share_trains_the_world_model_on_the_newest_rows(monkeypatch):
+    model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **{**TINY, "replay_recent_fraction": 0.5})
+    draws = []
+    original = model.replay_buffer.sample
+    monkeypatch.setattr(model.replay_buffer, "sample", lambda *a, **k: draws.append(k) or original(*a, **k))
+    model.learn(TINY["seed_steps"] + 2 * TINY["n_steps"])
+    assert draws and all(d == {"recent_fraction": 0.5, "recent_steps": TINY["n_steps"]} for d in draws)
+    # the default draws as every version before the option did: no keyword at all
+    plain = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **TINY)
+    plain_draws = []
+    plain_original = plain.replay_buffer.sample
+    monkeypatch.setattr(plain.replay_buffer, "sample", lambda *a, **k: plain_draws.append(k) or plain_original(*a, **k))
+    plain.learn(TINY["seed_steps"] + TINY["n_steps"])
+    assert plain_draws and all(d == {} for d in plain_draws)
 
 
 def test_latent_ppo_has_no_barrier_coef():

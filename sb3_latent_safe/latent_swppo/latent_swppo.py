@@ -138,6 +138,12 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
     :param chunk_length: ``L``, steps per chunk
     :param seed_steps: uniform random actions until the replay buffer holds this many steps (Algorithm 1's seed data)
     :param seed_episodes: ... and until this many episodes have finished
+    :param replay_recent_fraction: share of each world-model batch's ``B`` chunks drawn from every env's newest
+        ``replay_recent_steps`` rows instead of uniformly over the buffer (default 0: uniform, as before). A uniform
+        draw over a growing buffer reaches the newest rows least, so the world model lags the policy that drives
+        (``benchmarks/results/open_loop_speed/``); DreamerV3's replay mixes its newest data into every batch
+    :param replay_recent_steps: the newest rows per env that the recent chunks lie in; ``None``: ``n_steps``, the
+        newest rollout
     :param exploration_noise: std of the Gaussian noise added to the sampled action in the real env (after the
         seed phase), clipped to the action bounds; 0 disables it; None (default): 0.1 for the clipped Gaussian, 0 for
         the bounded distributions (their own std explores)
@@ -203,6 +209,8 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         chunk_length: int = 32,
         seed_steps: int = 1000,
         seed_episodes: int = 5,
+        replay_recent_fraction: float = 0.0,
+        replay_recent_steps: int | None = None,
         exploration_noise: float | None = None,
         buffer_size: int = 100_000,
         world_model_kwargs: dict[str, Any] | None = None,
@@ -255,6 +263,8 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         self.chunk_length = chunk_length
         self.seed_steps = seed_steps
         self.seed_episodes = seed_episodes
+        self.replay_recent_fraction = replay_recent_fraction
+        self.replay_recent_steps = replay_recent_steps
         self.exploration_noise = exploration_noise
         self.buffer_size = buffer_size
         self.world_model_kwargs = dict(world_model_kwargs or {})
@@ -312,6 +322,15 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         _check(
             isinstance(self.buffer_size, (int, np.integer)) and self.buffer_size >= self.chunk_length,
             f"buffer_size must be an integer >= chunk_length ({self.chunk_length}), got {self.buffer_size!r}",
+        )
+        _check(
+            isinstance(self.replay_recent_fraction, (float, int)) and 0.0 <= self.replay_recent_fraction <= 1.0,
+            f"replay_recent_fraction must be a number in [0, 1], got {self.replay_recent_fraction!r}",
+        )
+        _check(
+            self.replay_recent_steps is None
+            or (isinstance(self.replay_recent_steps, (int, np.integer)) and self.replay_recent_steps >= 1),
+            f"replay_recent_steps must be an integer >= 1 or None (n_steps), got {self.replay_recent_steps!r}",
         )
         _check(0.0 <= self.gamma <= 1.0, f"gamma must be in [0, 1], got {self.gamma}")
         _check(0.0 <= self.gae_lambda <= 1.0, f"gae_lambda must be in [0, 1], got {self.gae_lambda}")
@@ -556,6 +575,15 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
     def _ready_to_train(self) -> bool:
         return not self._in_seed_phase() and int(self.replay_buffer.steps_per_env.max()) >= self.chunk_length
 
+    def _sample_world_model_batch(self) -> SequenceBatch:
+        """``B`` chunks of ``L`` real steps, a ``replay_recent_fraction`` share of them from the newest rows."""
+        if not self.replay_recent_fraction:  # the draw of the versions before the option, bit for bit
+            return self.replay_buffer.sample(self.sequence_batch_size, self.chunk_length)
+        recent = self.n_steps if self.replay_recent_steps is None else self.replay_recent_steps
+        return self.replay_buffer.sample(
+            self.sequence_batch_size, self.chunk_length, recent_fraction=self.replay_recent_fraction, recent_steps=recent
+        )
+
     def _train_world_model(self, batch: SequenceBatch) -> tuple[dict[str, float], RSSMState]:
         """
         One gradient step of the world model on Eq. 5.
@@ -784,7 +812,7 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         clip_range = self.clip_range(self._current_progress_remaining)  # type: ignore[operator]
         clip_range_vf = None if self.clip_range_vf is None else self.clip_range_vf(self._current_progress_remaining)  # type: ignore[operator]
         for _ in range(self.collect_interval):
-            batch = self.replay_buffer.sample(self.sequence_batch_size, self.chunk_length)
+            batch = self._sample_world_model_batch()
             wm_metrics, posterior = self._train_world_model(batch)
             self._n_world_model_updates += 1
             for name, value in wm_metrics.items():

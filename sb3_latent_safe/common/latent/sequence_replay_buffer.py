@@ -286,18 +286,27 @@ class SequenceReplayBuffer:
         if len(done_envs):
             self.add_reset(np.asarray(new_obs)[done_envs], env_indices=done_envs)
 
-    def sample(self, batch_size: int, chunk_length: int) -> SequenceBatch:
+    def sample(
+        self, batch_size: int, chunk_length: int, *, recent_fraction: float = 0.0, recent_steps: int = 0
+    ) -> SequenceBatch:
         """
         Draw ``batch_size`` chunks of ``chunk_length`` consecutive rows, uniformly over every (env, start) pair
         whose chunk stays inside the rows written so far. Uses ``np.random`` (seeded by SB3's ``set_random_seed``).
 
         :param batch_size: ``B``
         :param chunk_length: ``L``
+        :param recent_fraction: share of the ``B`` chunks drawn instead from each env's newest ``recent_steps`` rows
+            (uniformly over those (env, start) pairs), so that the newest data, which a uniform draw over a growing
+            buffer reaches least, are trained on at once (DreamerV3's replay mixes its newest data in the same way).
+            ``0`` draws exactly as before, the same random numbers
+        :param recent_steps: the newest rows per env that the recent chunks lie in (at least ``L``)
         :return: tensors ``(B, L, ...)`` on :attr:`device`
         """
         length = int(chunk_length)
         if length < 1 or length > self.buffer_size:
             raise ValueError(f"chunk_length must be in [1, buffer_size={self.buffer_size}], got {chunk_length}")
+        if not 0.0 <= recent_fraction <= 1.0:
+            raise ValueError(f"recent_fraction must be in [0, 1], got {recent_fraction}")
         held = self.steps_per_env
         starts = np.maximum(held - length + 1, 0)  # valid chunk starts per env
         if starts.sum() == 0:
@@ -305,10 +314,14 @@ class SequenceReplayBuffer:
                 f"cannot sample chunks of chunk_length={length}: the buffer holds {held.tolist()} steps per env, "
                 f"fewer than {length} in every env; collect more steps first"
             )
-        flat = np.random.randint(0, starts.sum(), size=int(batch_size))
-        ends = np.cumsum(starts)
-        envs = np.searchsorted(ends, flat, side="right")  # (B,)
-        offsets = flat - (ends[envs] - starts[envs])
+        n_recent = int(round(int(batch_size) * recent_fraction))
+        envs, offsets = _draw(starts, int(batch_size) - n_recent)
+        if n_recent:
+            # the newest starts of each env: those whose chunk ends within its newest max(recent_steps, L) rows
+            recent = np.minimum(starts, max(int(recent_steps), length) - length + 1)
+            recent_envs, recent_offsets = _draw(recent, n_recent)
+            envs = np.concatenate([envs, recent_envs])
+            offsets = np.concatenate([offsets, recent_offsets + starts[recent_envs] - recent[recent_envs]])
         oldest = np.where(self.full[envs], self.pos[envs], 0)  # physical row of each env's oldest step
         rows = (oldest[:, None] + offsets[:, None] + np.arange(length)) % self.buffer_size  # (B, L)
         cols = envs[:, None]
@@ -430,3 +443,11 @@ def _check_buffer_zip(path: str | os.PathLike | IO[bytes], where: str) -> None:
     finally:
         if start is not None:
             path.seek(start)  # type: ignore[union-attr]
+
+
+def _draw(counts: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` uniform draws over the pairs (env ``e``, index ``< counts[e]``): the envs and the indices."""
+    flat = np.random.randint(0, counts.sum(), size=n)
+    ends = np.cumsum(counts)
+    envs = np.searchsorted(ends, flat, side="right")  # (n,)
+    return envs, flat - (ends[envs] - counts[envs])
