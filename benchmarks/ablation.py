@@ -83,9 +83,10 @@ LEARNING_RATES = {"lr1e-4": 1e-4, "lr3e-5": 3e-5}
 def row_overrides(row: str) -> dict[str, Any]:
     """
     The overrides of :data:`BASE` that a row name spells:
-    ``<schedule>_<lr>[_<dist>][_<scale>][_b<coef>][_noslow][_disc][_spd][_end<m>][_cpw<weight>][_cal]``, e.g. ``s0.4_lr3e-5``,
-    ``s0.4_lr3e-5_beta_minibatch``, ``s0.4_lr3e-5_b0.1``, ``s0.4_lr3e-5_disc_cpw10`` (``cpw``: the cost head's
-    ``cost_pos_weight``).
+    ``<schedule>_<lr>[_<dist>][_<scale>][_b<coef>][_noslow][_disc][_spd][_end<m>][_cpw<weight>][_cal][_wm<k>]``, e.g.
+    ``s0.4_lr3e-5``, ``s0.4_lr3e-5_beta_minibatch``, ``s0.4_lr3e-5_b0.1``, ``s0.4_lr3e-5_disc_cpw10`` (``cpw``: the cost
+    head's ``cost_pos_weight``; ``wm<k>``: k times the world-model updates per env step, ``collect_interval`` and
+    ``policy_update_interval`` both multiplied by k, so the actor's steps per env step stay the schedule's).
     """
     parts = row.split("_")
     if len(parts) < 2 or parts[0] not in SCHEDULES or parts[1] not in LEARNING_RATES:
@@ -116,6 +117,10 @@ def row_overrides(row: str) -> dict[str, Any]:
             overrides["barrier_coef"] = float(part[1:])
         elif part == "noslow":
             overrides["slow_critic_rate"] = None
+        elif part.startswith("wm") and part[2:].isdigit() and int(part[2:]) >= 1:
+            factor = int(part[2:])
+            overrides["collect_interval"] = BASE["collect_interval"] * factor
+            overrides["policy_update_interval"] = interval * factor
         else:
             raise ValueError(f"row {row!r}: unknown part {part!r}")
     overrides["advantage_scale"] = scale

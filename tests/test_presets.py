@@ -69,6 +69,21 @@ def test_spd_rows_add_the_speed_channel_to_training_and_evaluation(monkeypatch):
             ablation.learning_curves_argv(bad, 0, ablation.parse_args([]))
 
 
+def test_wm_rows_multiply_the_world_model_updates_and_keep_the_actor_steps(monkeypatch):
+    monkeypatch.syspath_prepend(BENCHMARKS)
+    ablation = pytest.importorskip("ablation")
+    base, wm3 = ablation.row_overrides("s0.4_lr3e-5"), ablation.row_overrides("s0.4_lr3e-5_disc_spd_wm3")
+    assert (base.get("collect_interval", ablation.BASE["collect_interval"]), base["policy_update_interval"]) == (40, 1)
+    assert (wm3["collect_interval"], wm3["policy_update_interval"]) == (120, 3)
+    # actor steps per env step: collect_interval / policy_update_interval, the same
+    assert wm3["collect_interval"] / wm3["policy_update_interval"] == 40 / base["policy_update_interval"]
+    schedule = ("collect_interval", "policy_update_interval")
+    assert {k: v for k, v in wm3.items() if k not in schedule} == {k: v for k, v in base.items() if k not in schedule}
+    for bad in ("s0.4_lr3e-5_wm", "s0.4_lr3e-5_wm0", "s0.4_lr3e-5_wmx"):
+        with pytest.raises(ValueError, match="unknown part"):
+            ablation.row_overrides(bad)
+
+
 def test_trainmix_benchmark_preset_builds_the_benchmark_model(monkeypatch):
     monkeypatch.syspath_prepend(BENCHMARKS)
     monkeypatch.setattr(sys, "argv", ["learning_curves.py"])
