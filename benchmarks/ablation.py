@@ -80,13 +80,25 @@ SCHEDULES = {"s1.6": (960, 1), "s0.4": (IMAGINED, 1), "s0.1": (IMAGINED, 4)}
 LEARNING_RATES = {"lr1e-4": 1e-4, "lr3e-5": 3e-5}
 
 
+def _unit_interval(row: str, part: str, text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 0.0 < value <= 1.0:
+        raise ValueError(f"row {row!r}: part {part!r} must be alpha<a> with a in (0, 1], e.g. alpha0.5")
+    return value
+
+
 def row_overrides(row: str) -> dict[str, Any]:
     """
     The overrides of :data:`BASE` that a row name spells:
-    ``<schedule>_<lr>[_<dist>][_<scale>][_b<coef>][_noslow][_disc][_spd][_end<m>][_cpw<weight>][_cal][_wm<k>]``, e.g.
+    ``<schedule>_<lr>[_<dist>][_<scale>][_b<coef>][_alpha<a>][_noslow][_disc][_spd][_end<m>][_cpw<weight>][_cal][_wm<k>]``,
+    e.g.
     ``s0.4_lr3e-5``, ``s0.4_lr3e-5_beta_minibatch``, ``s0.4_lr3e-5_b0.1``, ``s0.4_lr3e-5_disc_cpw10`` (``cpw``: the cost
     head's ``cost_pos_weight``; ``wm<k>``: k times the world-model updates per env step, ``collect_interval`` and
-    ``policy_update_interval`` both multiplied by k, so the actor's steps per env step stay the schedule's).
+    ``policy_update_interval`` both multiplied by k, so the actor's steps per env step stay the schedule's; ``alpha<a>``:
+    the barrier's class-K slope, in (0, 1]).
     """
     parts = row.split("_")
     if len(parts) < 2 or parts[0] not in SCHEDULES or parts[1] not in LEARNING_RATES:
@@ -115,6 +127,10 @@ def row_overrides(row: str) -> dict[str, Any]:
             overrides["world_model_kwargs"] = {**BASE["world_model_kwargs"], "cost_pos_weight": float(part[3:])}
         elif part.startswith("b"):
             overrides["barrier_coef"] = float(part[1:])
+        elif part.startswith("alpha"):
+            # the class-K slope of Eq. 7: B(z') >= (1 - alpha) B(z) + eta holds at rest only where B >= eta / alpha,
+            # so a small alpha asks every safe state below that level to climb (to slow down, when B falls with speed)
+            overrides["alpha"] = _unit_interval(row, part, part[5:])
         elif part == "noslow":
             overrides["slow_critic_rate"] = None
         elif part.startswith("wm") and part[2:].isdigit() and int(part[2:]) >= 1:

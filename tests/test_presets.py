@@ -84,6 +84,18 @@ def test_wm_rows_multiply_the_world_model_updates_and_keep_the_actor_steps(monke
             ablation.row_overrides(bad)
 
 
+def test_alpha_rows_set_the_class_k_slope_and_refuse_values_outside_its_range(monkeypatch):
+    monkeypatch.syspath_prepend(BENCHMARKS)
+    ablation = pytest.importorskip("ablation")
+    base = ablation.row_overrides("s0.4_lr3e-5_disc_spd_wm3")
+    row = ablation.row_overrides("s0.4_lr3e-5_disc_spd_wm3_alpha0.5")
+    assert row == {**base, "alpha": 0.5}
+    assert ablation.row_overrides("s0.4_lr3e-5_alpha1")["alpha"] == 1.0
+    for bad in ("s0.4_lr3e-5_alpha", "s0.4_lr3e-5_alpha0", "s0.4_lr3e-5_alpha1.5", "s0.4_lr3e-5_alphax"):
+        with pytest.raises(ValueError, match="alpha<a> with a in"):
+            ablation.row_overrides(bad)
+
+
 def test_trainmix_benchmark_preset_builds_the_benchmark_model(monkeypatch):
     monkeypatch.syspath_prepend(BENCHMARKS)
     monkeypatch.setattr(sys, "argv", ["learning_curves.py"])
