@@ -206,6 +206,8 @@ class Args:
     """checkpoints (git-ignored), one folder per row"""
     report_only: bool = False
     """only rebuild ablation.md / ablation.csv from what is there"""
+    snapshot_every: int = 0
+    """learning_curves.py's --snapshot-every: keep a copy of the model every this many env steps (0: none)"""
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -226,6 +228,7 @@ def learning_curves_argv(row: str, seed: int, args: Args) -> list[str]:
         *(["--env-config", json.dumps(row_env_config(row))] if row_env_config(row) else []),
         "--out", os.path.join(args.out, row),
         "--checkpoint-dir", os.path.join(args.checkpoint_dir, row),
+        *(["--snapshot-every", str(args.snapshot_every)] if args.snapshot_every else []),
     ]  # fmt: skip
 
 

@@ -153,6 +153,10 @@ class Args:
     """env steps between two checkpoints (rounded up to a multiple of log_every); 0: only the final one"""
     checkpoint_replay_buffer: bool = True
     """save the replay buffer with the checkpoint (needed to resume latent agents and SAC faithfully)"""
+    snapshot_every: int = 0
+    """env steps between two kept copies of the model, checkpoint_dir/<run>/snapshots/model_<env steps>.zip (rounded
+    up to a multiple of log_every; for probing what a run was at a given step; training is the same with or without
+    them); 0: none"""
     n_envs: int = 1
     """parallel envs (DummyVecEnv) of every algorithm"""
     n_stack: int = 4
@@ -214,6 +218,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
         usage_error(f"--algo-kwargs: unknown algorithms {sorted(unknown)}; choose among {list(ALGORITHMS)}")
     if values["total_env_steps"] <= 0 or values["log_every"] <= 0 or values["checkpoint_every"] < 0:
         usage_error("--total-env-steps and --log-every must be positive, --checkpoint-every >= 0")
+    if values["snapshot_every"] < 0:
+        usage_error(f"--snapshot-every must be >= 0 (0: no snapshots), got {values['snapshot_every']}")
     if values["eval_every"] < 0 or values["eval_episodes"] <= 0:
         usage_error("--eval-every must be >= 0 and --eval-episodes positive")
     if values["eval_every"]:
@@ -360,6 +366,7 @@ class CurveLogger(BaseCallback):
         checkpoint_folder: str | None = None,
         checkpoint_replay_buffer: bool = True,
         state: dict[str, Any] | None = None,
+        snapshot_every: int = 0,
     ):
         super().__init__()
         self.csv_path = csv_path
@@ -373,6 +380,8 @@ class CurveLogger(BaseCallback):
         self.total_cost = float(state.get("total_cost", 0.0))
         self.next_row = int(state.get("next_row", log_every))
         self.next_checkpoint = int(state.get("next_checkpoint", checkpoint_every))
+        self.snapshot_every = snapshot_every
+        self.next_snapshot = int(state.get("next_snapshot", snapshot_every))
         self.start = time.time() - float(state.get("wall_time_s", 0.0))
         #: the best evaluation so far, written into every checkpoint: the evaluator's, or the loaded state's as it was
         self.evaluator: Evaluator | None = None
@@ -388,6 +397,10 @@ class CurveLogger(BaseCallback):
             self.write()
             while self.next_row <= self.num_timesteps:
                 self.next_row += self.log_every
+            if self.snapshot_every and self.num_timesteps >= self.next_snapshot:
+                while self.next_snapshot <= self.num_timesteps:
+                    self.next_snapshot += self.snapshot_every
+                self.snapshot()
             if self.checkpoint_every and self.num_timesteps >= self.next_checkpoint:
                 while self.next_checkpoint <= self.num_timesteps:
                     self.next_checkpoint += self.checkpoint_every
@@ -405,8 +418,16 @@ class CurveLogger(BaseCallback):
             total_cost=self.total_cost,
             next_row=self.next_row,
             next_checkpoint=self.next_checkpoint,
+            next_snapshot=self.next_snapshot,
             **(self.evaluator.state() if self.evaluator is not None else self.carried),
         )
+
+    def snapshot(self) -> None:
+        """The model alone, kept under ``snapshots/`` (no replay buffer, no state: not a resume point)."""
+        if self.checkpoint_folder is not None:
+            folder = os.path.join(self.checkpoint_folder, "snapshots")
+            os.makedirs(folder, exist_ok=True)
+            self.model.save(os.path.join(folder, f"model_{self.num_timesteps}.zip"))
 
     def checkpoint(self) -> None:
         if self.checkpoint_folder is not None:
@@ -747,6 +768,7 @@ def train_run(algo: str, seed: int, args: Args, path: str) -> None:
         folder,
         args.checkpoint_replay_buffer,
         state,
+        args.snapshot_every and -(-args.snapshot_every // args.log_every) * args.log_every,
     )
     evaluator = None
     if args.eval_every and remaining > 0:

@@ -193,6 +193,28 @@ def test_training_rows_are_the_same_with_evaluation_on_or_off(tmp_path, algo, sl
     assert len(learning_curves.all_rows(on.out)) == 4
 
 
+def test_snapshots_keep_the_model_at_their_steps_and_change_no_training_row(tmp_path, capsys):
+    with_snapshots = tiny_args(tmp_path / "on", "latent_swppo", eval_every=0, snapshot_every=100)
+    without = tiny_args(tmp_path / "off", "latent_swppo", eval_every=0)
+    learning_curves.run(with_snapshots)
+    learning_curves.run(without)
+    (path_on, folder_on), (path_off, _) = run_files(with_snapshots, "latent_swppo"), run_files(without, "latent_swppo")
+    drop_wall = lambda rows: [{k: v for k, v in r.items() if k != "wall_time_s"} for r in rows]  # noqa: E731
+    assert drop_wall(read_csv(path_on)) == drop_wall(read_csv(path_off))
+    assert read_csv(learning_curves.diagnostics_csv(path_on)) == read_csv(learning_curves.diagnostics_csv(path_off))
+    # 100 rounds up to the rows' 64: snapshots at 128 and 256, each the model as it was there
+    snapshots = sorted(os.listdir(os.path.join(folder_on, "snapshots")))
+    assert snapshots == ["model_128.zip", "model_256.zip"]
+    early, late = (LatentSWPPO.load(os.path.join(folder_on, "snapshots", name), device="cpu") for name in snapshots)
+    assert (early.num_timesteps, late.num_timesteps) == (128, 256)
+    # copies, not the same file twice: the world model trained between the two
+    pairs = zip(early.policy.world_model.state_dict().values(), late.policy.world_model.state_dict().values(), strict=True)
+    assert not all(th.equal(a, b) for a, b in pairs)
+    with pytest.raises(SystemExit):
+        learning_curves.parse_args(["--snapshot-every", "-1"])
+    assert "--snapshot-every must be >= 0" in capsys.readouterr().err
+
+
 def test_every_evaluation_drives_the_same_held_out_episodes(tmp_path):
     args = tiny_args(tmp_path, "ppo", eval_seed=12_345)
 
