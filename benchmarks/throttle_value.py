@@ -182,7 +182,9 @@ def ppo_pull(model, features: np.ndarray, repeats: int, seed: int) -> np.ndarray
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     if args.algo not in RECURRENT_ALGORITHMS:
-        raise SystemExit(f"--algo must be one of {sorted(RECURRENT_ALGORITHMS)} (a world model to imagine with), got {args.algo!r}")
+        raise SystemExit(
+            f"--algo must be one of {sorted(RECURRENT_ALGORITHMS)} (a world model to imagine with), got {args.algo!r}"
+        )
     if args.steps < 1 or args.horizon < 1:
         raise SystemExit(f"--steps and --horizon must be >= 1, got {args.steps} and {args.horizon}")
     model = get_algorithm(args.algo).load(args.model, device="cpu")
@@ -200,7 +202,8 @@ def main(argv: list[str] | None = None) -> None:
         f"Command: `python benchmarks/throttle_value.py --model {args.model} --algo {args.algo} --env-id {args.env_id}"
         + (f" --bev-size {args.bev_size}" if args.bev_size else "")
         + (" --speed-channel" if args.speed_channel else "")
-        + f" --shifts {' '.join(str(s) for s in args.shifts)} --steps {args.steps} --horizon {args.horizon} --seed {args.seed}`",
+        + f" --shifts {' '.join(str(s) for s in args.shifts)} --steps {args.steps} --horizon {args.horizon}"
+        + f" --seed {args.seed}`",
         "",
         f"The deterministic policy with its throttle shifted by delta, driven for at least {args.steps} env steps from reset "
         f"seed {args.seed} on; from every step's posterior the world model imagines {args.horizon} steps with the same "
@@ -227,15 +230,22 @@ def main(argv: list[str] | None = None) -> None:
             pull = ppo_pull(model, rows["features"], args.repeats, args.seed)
     env.close()
     if 0.0 in args.shifts:
-        lines += ["", f"PPO term's pull on the location at shift 0 ({args.repeats} imaginations from the driven states; "
-                  f"advantage_scale {model.advantage_scale!r}): "]
+        lines += [
+            "",
+            f"PPO term's pull on the location at shift 0 ({args.repeats} imaginations from the driven states; "
+            f"advantage_scale {model.advantage_scale!r}): ",
+        ]
         if pull is None:
             lines[-1] += "not measured for the Beta actor."
         else:
             names = ["throttle", "steering"] + [f"action {d}" for d in range(2, pull.shape[1])]
-            lines[-1] += "; ".join(
-                f"{names[d]} {pull[:, d].mean():+.4f} (std over imaginations {pull[:, d].std():.4f})" for d in range(pull.shape[1])
-            ) + "."
+            lines[-1] += (
+                "; ".join(
+                    f"{names[d]} {pull[:, d].mean():+.4f} (std over imaginations {pull[:, d].std():.4f})"
+                    for d in range(pull.shape[1])
+                )
+                + "."
+            )
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out:

@@ -30,12 +30,18 @@ def test_the_shift_moves_the_throttle_only_and_stays_inside_the_bounds():
     np.testing.assert_allclose(throttle_value.shifted(np.array([[-0.5, -0.3]]), -0.25, low, high), [[-0.75, -0.3]])
 
 
-def test_a_run_writes_one_row_per_shift_and_the_ppo_pull(tmp_path):
+@pytest.fixture
+def untrained_model(tmp_path):
+    """An untrained LatentSWPPO on 32 px LaneKeep frames, saved; its path."""
     env = gym.make("SafeBEV-LaneKeep-v0", config={"bev_size": 32})
-    model = LatentSWPPO("BEVPolicy", env, seed=0, **tiny_latent())
     path = tmp_path / "model.zip"
-    model.save(path)
+    LatentSWPPO("BEVPolicy", env, seed=0, **tiny_latent()).save(path)
     env.close()
+    return path
+
+
+def test_a_run_writes_one_row_per_shift_and_the_ppo_pull(tmp_path, untrained_model):
+    path = untrained_model
     out = tmp_path / "value.md"
     throttle_value.main(
         [
@@ -49,11 +55,6 @@ def test_a_run_writes_one_row_per_shift_and_the_ppo_pull(tmp_path):
     assert "PPO term's pull on the location at shift 0" in text and "throttle " in text
 
 
-def test_a_model_trained_on_other_frames_is_refused(tmp_path):
-    env = gym.make("SafeBEV-LaneKeep-v0", config={"bev_size": 32})
-    model = LatentSWPPO("BEVPolicy", env, seed=0, **tiny_latent())
-    path = tmp_path / "model.zip"
-    model.save(path)
-    env.close()
+def test_a_model_trained_on_other_frames_is_refused(untrained_model):
     with pytest.raises(SystemExit, match="--bev-size and --speed-channel"):
-        throttle_value.main(["--model", str(path), "--env-id", "SafeBEV-LaneKeep-v0", "--bev-size", "48"])
+        throttle_value.main(["--model", str(untrained_model), "--env-id", "SafeBEV-LaneKeep-v0", "--bev-size", "48"])
