@@ -46,6 +46,7 @@ from torch import nn
 
 from sb3_latent_safe.common.barrier import BarrierLoss, barrier_loss, unsafe_labels
 from sb3_latent_safe.common.cost_aware import CostAwareMixin
+from sb3_latent_safe.common.distributions import location
 from sb3_latent_safe.common.latent.imagination_buffer import ImaginationBuffer, ImaginationBufferSamples
 from sb3_latent_safe.common.latent.sequence_replay_buffer import SequenceReplayBuffer
 from sb3_latent_safe.common.latent.type_aliases import SequenceBatch
@@ -53,6 +54,7 @@ from sb3_latent_safe.common.latent.world_model import RSSMState, WorldModelConfi
 from sb3_latent_safe.common.monitor import step_cost
 from sb3_latent_safe.common.persistence import PersistenceMixin, atomic_write
 from sb3_latent_safe.common.validation import InputCheckMixin
+from sb3_latent_safe.latent_swppo.actor_pull import AdamPull
 from sb3_latent_safe.latent_swppo.imagination import (
     Imagined,
     action_statistics,
@@ -431,6 +433,8 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
                 f"slow_critic_rate={self.slow_critic_rate} needs a policy with a slow critic: pass "
                 "policy_kwargs=dict(slow_critic=True), or slow_critic_rate=None"
             )
+        #: which loss term moves the actor's location (diagnostics ``action<d>_pull_<term>``); not saved
+        self._actor_pull = AdamPull(("ppo", "barrier") if self.barrier_to_actor else ("ppo",))
         self.replay_buffer = SequenceReplayBuffer(
             max(self.buffer_size // self.n_envs, self.chunk_length),
             self.observation_space,  # type: ignore[arg-type]
@@ -461,7 +465,7 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         self._latent, self._prev_actions = None, None
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "imagination_buffer", "_latent", "_prev_actions"]
+        return [*super()._excluded_save_params(), "imagination_buffer", "_latent", "_prev_actions", "_actor_pull"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer", "policy.world_model_optimizer", "policy.barrier_optimizer"], []
@@ -784,10 +788,28 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
             barrier_norms = [(p.grad - g).norm() for p, g in zip(actor_params, ppo_grads, strict=True) if p.grad is not None]
             logs["diagnostics/actor_grad_norm_barrier"].append(float(th.linalg.vector_norm(th.stack(barrier_norms))))
             actor_loss = loss + self.barrier_coef * barrier.total
-        nn.utils.clip_grad_norm_(actor_critic_params, self.max_grad_norm)
+        pull = AdamPull.supported(self.policy.optimizer)
+        if pull:  # the location's Jacobian at the weights before the step (a graph of its own: no .grad touched)
+            locations = location(self.policy.get_distribution(data.observations)).mean(0)
+            jacobians = AdamPull.location_jacobians(locations, actor_params)
+            term_grads = {"ppo": ppo_grads}
+            if self.barrier_to_actor:
+                term_grads["barrier"] = [
+                    th.zeros_like(g) if p.grad is None else p.grad - g for p, g in zip(actor_params, ppo_grads, strict=True)
+                ]
+        total_norm = float(nn.utils.clip_grad_norm_(actor_critic_params, self.max_grad_norm))
         nn.utils.clip_grad_norm_(barrier_params, self.max_grad_norm)
         self.policy.optimizer.step()
         self.policy.barrier_optimizer.step()
+        if pull:
+            clip_factor = min(1.0, self.max_grad_norm / (total_norm + 1e-6))  # as clip_grad_norm_ scaled the grads
+            pulls = self._actor_pull.step(self.policy.optimizer, actor_params, term_grads, clip_factor, jacobians)
+            with th.no_grad():
+                moved = location(self.policy.get_distribution(data.observations)).mean(0) - locations.detach()
+            for d in range(len(moved)):
+                logs[f"diagnostics/action{d}_loc_step"].append(float(moved[d]))
+                for term, values in pulls.items():
+                    logs[f"diagnostics/action{d}_pull_{term}"].append(values[d])
         if self.slow_critic_rate is not None:
             self.policy.update_slow_critic(self.slow_critic_rate)
         for name, value in stats.items():
