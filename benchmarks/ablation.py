@@ -93,12 +93,12 @@ def _unit_interval(row: str, part: str, text: str) -> float:
 def row_overrides(row: str) -> dict[str, Any]:
     """
     The overrides of :data:`BASE` that a row name spells:
-    ``<schedule>_<lr>[_<dist>][_<scale>][_b<coef>][_alpha<a>][_noslow][_disc][_spd][_end<m>][_cpw<weight>][_cal][_wm<k>]``,
+    ``<schedule>_<lr>[_<dist>][_<scale>][_b<coef>][_alpha<a>][_noslow][_disc][_spd][_end<m>][_cpw<weight>][_cal][_wm<k>][_symlog]``,
     e.g.
     ``s0.4_lr3e-5``, ``s0.4_lr3e-5_beta_minibatch``, ``s0.4_lr3e-5_b0.1``, ``s0.4_lr3e-5_disc_cpw10`` (``cpw``: the cost
     head's ``cost_pos_weight``; ``wm<k>``: k times the world-model updates per env step, ``collect_interval`` and
     ``policy_update_interval`` both multiplied by k, so the actor's steps per env step stay the schedule's; ``alpha<a>``:
-    the barrier's class-K slope, in (0, 1]).
+    the barrier's class-K slope, in (0, 1]; ``symlog``: the world model's reward head regresses ``symlog(r)``).
     """
     parts = row.split("_")
     if len(parts) < 2 or parts[0] not in SCHEDULES or parts[1] not in LEARNING_RATES:
@@ -124,7 +124,11 @@ def row_overrides(row: str) -> dict[str, Any]:
             # sigmoid, and main() refuses to train them now
             continue
         if part.startswith("cpw"):
-            overrides["world_model_kwargs"] = {**BASE["world_model_kwargs"], "cost_pos_weight": float(part[3:])}
+            world_model = overrides.get("world_model_kwargs", BASE["world_model_kwargs"])
+            overrides["world_model_kwargs"] = {**world_model, "cost_pos_weight": float(part[3:])}
+        elif part == "symlog":  # the reward head regresses symlog(r) (WorldModelConfig.reward_transform)
+            world_model = overrides.get("world_model_kwargs", BASE["world_model_kwargs"])
+            overrides["world_model_kwargs"] = {**world_model, "reward_transform": "symlog"}
         elif part.startswith("b"):
             overrides["barrier_coef"] = float(part[1:])
         elif part.startswith("alpha"):

@@ -8,6 +8,7 @@ import pytest
 
 import sb3_latent_safe  # noqa: F401  (registers the ids)
 from sb3_latent_safe import LatentSWPPO
+from sb3_latent_safe.common.latent.world_model import WorldModelConfig
 from sb3_latent_safe.latent_swppo.presets import PRESETS, QUICK_LANEKEEP, TRAINMIX_BENCHMARK
 
 BENCHMARKS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
@@ -94,6 +95,18 @@ def test_alpha_rows_set_the_class_k_slope_and_refuse_values_outside_its_range(mo
     for bad in ("s0.4_lr3e-5_alpha", "s0.4_lr3e-5_alpha0", "s0.4_lr3e-5_alpha1.5", "s0.4_lr3e-5_alphax"):
         with pytest.raises(ValueError, match="alpha<a> with a in"):
             ablation.row_overrides(bad)
+
+
+def test_symlog_rows_change_the_reward_head_alone_and_combine_with_cpw(monkeypatch):
+    monkeypatch.syspath_prepend(BENCHMARKS)
+    ablation = pytest.importorskip("ablation")
+    base = ablation.row_overrides("s0.4_lr3e-5_minibatch_disc_spd_wm3_alpha1")
+    row = ablation.row_overrides("s0.4_lr3e-5_minibatch_disc_spd_wm3_alpha1_symlog")
+    assert "world_model_kwargs" not in base  # the row runs on BASE's world model
+    assert row == {**base, "world_model_kwargs": {**ablation.BASE["world_model_kwargs"], "reward_transform": "symlog"}}
+    both = ablation.row_overrides("s0.4_lr3e-5_cpw10_symlog")["world_model_kwargs"]
+    assert both["cost_pos_weight"] == 10.0 and both["reward_transform"] == "symlog"
+    WorldModelConfig(**both)  # a valid world-model config
 
 
 def test_trainmix_benchmark_preset_builds_the_benchmark_model(monkeypatch):

@@ -20,7 +20,7 @@ from sb3_latent_safe.common.latent.world_model import (
     reconstruction_loss,
     roc_auc,
 )
-from sb3_latent_safe.common.latent.world_model.losses import foreground_weights
+from sb3_latent_safe.common.latent.world_model.losses import foreground_weights, symexp, symlog
 
 ACT_SPACE = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
 #: a tiny model for 32 x 32 frames: learning tests run in seconds
@@ -126,6 +126,31 @@ def test_loss_terms_are_finite_and_sum_to_the_total():
     metrics, posterior = model.update(random_batch(4, 6), optimizer)
     assert np.isfinite(metrics["grad_norm"]) and not posterior.belief.requires_grad
     assert posterior.belief.shape == (4, 6, model.config.belief_size)
+
+
+def test_symlog_reward_head_regresses_the_squashed_reward_and_predicts_in_reward_units():
+    x = th.tensor([-150.0, -1.0, 0.0, 0.5, 2.0, 140.0])
+    th.testing.assert_close(symexp(symlog(x)), x)
+    assert symlog(th.tensor(140.0)).item() == pytest.approx(np.log(141.0))
+    th.manual_seed(0)
+    model = LatentWorldModel(obs_space(), ACT_SPACE, reward_transform="symlog", **SMALL)
+    batch = random_batch(2, 5)
+    batch = batch._replace(rewards=batch.rewards.clone().index_put_((th.tensor([0]), th.tensor([3])), th.tensor(120.0)))
+    head_output = 0.7
+    with th.no_grad():  # a head that outputs a constant: its loss and its reward are known
+        last = model.reward_head[-1]
+        last.weight.zero_()
+        last.bias.fill_(head_output)
+    _, terms, metrics = model.loss(batch)
+    valid = ~batch.is_first
+    expected_loss = ((head_output - symlog(batch.rewards)) ** 2)[valid].mean()
+    th.testing.assert_close(terms["reward"].detach(), expected_loss)
+    expected_mae = (symexp(th.tensor(head_output)) - batch.rewards).abs()[valid].mean()
+    assert metrics["reward_mae"] == pytest.approx(float(expected_mae), rel=1e-5)
+    features = th.zeros(3, model.feature_dim)
+    th.testing.assert_close(model.reward(features), symexp(th.full((3,), head_output)))
+    with pytest.raises(ValueError, match="reward_transform"):
+        WorldModelConfig(reward_transform="log")
 
 
 def test_presets_and_overrides():

@@ -10,6 +10,12 @@ Eq. 5 is ``sum_t KL + MSE(r_hat, r) + MSE(kappa_hat, kappa) + MSE(o_hat, o)``. W
   ``free_nats = 0`` give the plain KL of Eq. 5.
 - **Cost** (:func:`bernoulli_loss`): the cost is a label in {0, 1}, so the head outputs Bernoulli logits trained by
   binary cross-entropy, with a positive-class weight because costs are rare (the paper writes an MSE).
+- **Reward** (``reward_transform``): the paper's MSE by default. With ``"symlog"`` the head regresses
+  ``symlog(r) = sign(r) log(1 + |r|)`` (DreamerV3's squashing; :func:`symlog`, :func:`symexp`) and the model's
+  reward is ``symexp`` of it. A route-completion reward of 70-146 among per-step rewards of 0-2 dominates a plain
+  MSE: the head, unable to place it, spreads part of it over the states around it (on a LaneKeep replay buffer:
+  completion rewards predicted at 26-67, every other step overrated by 0.41 on average, MAE 1.26), and an actor
+  trained in imagination sees value where there is none.
 - **Reconstruction** (:func:`reconstruction_loss`): a plain MSE lets the decoder ignore 2-3 px cars (they are
   about 0.1% of the pixels). The default is a per-channel **foreground-balanced binary cross-entropy**: the frame
   channels are layers in [0, 255], read as Bernoulli targets ``o / 255``; in each frame and channel the
@@ -33,6 +39,7 @@ from torch.autograd.function import once_differentiable
 
 __all__ = [
     "RECON_LOSSES",
+    "REWARD_TRANSFORMS",
     "bernoulli_loss",
     "bernoulli_targets",
     "foreground_weights",
@@ -41,9 +48,24 @@ __all__ = [
     "kl_balance_loss",
     "masked_mean",
     "reconstruction_loss",
+    "symexp",
+    "symlog",
 ]
 
 RECON_LOSSES = ("balanced_bce", "bce", "mse")
+
+#: how the reward head's target is squashed: the paper's raw reward, or DreamerV3's symlog
+REWARD_TRANSFORMS = ("identity", "symlog")
+
+
+def symlog(x: th.Tensor) -> th.Tensor:
+    """``sign(x) * log(1 + |x|)``: close to ``x`` near 0, logarithmic for large ``|x|``."""
+    return th.sign(x) * th.log1p(x.abs())
+
+
+def symexp(x: th.Tensor) -> th.Tensor:
+    """The inverse of :func:`symlog`: ``sign(x) * (exp(|x|) - 1)``."""
+    return th.sign(x) * th.expm1(x.abs())
 
 
 def gaussian_kl(mean_a: th.Tensor, std_a: th.Tensor, mean_b: th.Tensor, std_b: th.Tensor) -> th.Tensor:

@@ -24,11 +24,14 @@ from torch import nn
 from sb3_latent_safe.common.latent.type_aliases import SequenceBatch
 from sb3_latent_safe.common.latent.world_model.losses import (
     RECON_LOSSES,
+    REWARD_TRANSFORMS,
     bernoulli_loss,
     bernoulli_targets,
     gaussian_entropy,
     masked_mean,
     reconstruction_loss,
+    symexp,
+    symlog,
 )
 from sb3_latent_safe.common.latent.world_model.memory import retain_freed_memory
 from sb3_latent_safe.common.latent.world_model.networks import (
@@ -73,6 +76,9 @@ class WorldModelConfig:
     :param kl_balance: weight of ``KL(sg(post) || prior)`` (trains the prior) against ``KL(post || sg(prior))``
     :param recon_loss: ``"balanced_bce"`` (per-channel foreground-balanced BCE, keeps small cars), ``"bce"`` or ``"mse"``
     :param foreground_share: in ``"balanced_bce"``, the share of a channel's weight on its foreground pixels
+    :param reward_transform: ``"identity"`` (the paper's MSE on the reward) or ``"symlog"`` (the head regresses
+        ``symlog(r)``, the model's reward is its ``symexp``: a rare large reward no longer dominates the loss; see
+        :mod:`~sb3_latent_safe.common.latent.world_model.losses`)
     :param cost_pos_weight: weight of the ``cost = 1`` term of the cost head's BCE (costs are rare)
     :param loss_scales: weight of each term in the total: keys ``kl``, ``recon``, ``reward``, ``cost``, ``cont``
         (missing keys keep 1.0)
@@ -108,6 +114,7 @@ class WorldModelConfig:
     recon_loss: str = "balanced_bce"
     foreground_share: float = 0.5
     cost_pos_weight: float = 1.0
+    reward_transform: str = "identity"
     loss_scales: dict[str, float] = field(default_factory=_default_scales)
     learning_rate: float = 6e-4
     adam_eps: float = 1e-5
@@ -134,6 +141,8 @@ class WorldModelConfig:
             raise ValueError("encoder_channels must hold at least one layer")
         if self.kernel_size not in (3, 4, 5):
             raise ValueError(f"kernel_size must be 3, 4 or 5, got {self.kernel_size}")
+        if self.reward_transform not in REWARD_TRANSFORMS:
+            raise ValueError(f"reward_transform must be one of {REWARD_TRANSFORMS}, got {self.reward_transform!r}")
         if self.cost_pos_weight <= 0:
             raise ValueError(f"cost_pos_weight must be > 0, got {self.cost_pos_weight}")
         for name in ("inplace_activations", "retain_freed_memory"):
@@ -328,7 +337,8 @@ class LatentWorldModel(nn.Module):
 
     def reward(self, features: th.Tensor) -> th.Tensor:
         """:return: predicted reward ``r_t`` received on arriving at the latent state, ``(...)``"""
-        return self.reward_head(features).squeeze(-1)
+        raw = self.reward_head(features).squeeze(-1)
+        return symexp(raw) if self.config.reward_transform == "symlog" else raw
 
     def cost_logits(self, features: th.Tensor) -> th.Tensor:
         """:return: logits of ``P(c_t = 1)``, ``(...)``"""
@@ -386,8 +396,13 @@ class LatentWorldModel(nn.Module):
         )
 
         valid = ~is_first
-        reward_pred = self.reward(feat)
-        reward_loss = masked_mean((reward_pred - rewards).pow(2), valid)
+        reward_raw = self.reward_head(feat).squeeze(-1)
+        if cfg.reward_transform == "symlog":
+            reward_loss = masked_mean((reward_raw - symlog(rewards)).pow(2), valid)
+            reward_pred = symexp(reward_raw)
+        else:
+            reward_loss = masked_mean((reward_raw - rewards).pow(2), valid)
+            reward_pred = reward_raw
         cost_logit = self.cost_logits(feat)
         cost_loss = masked_mean(bernoulli_loss(cost_logit, costs, cfg.cost_pos_weight), valid)
         cont_target = 1.0 - is_terminal.float()
