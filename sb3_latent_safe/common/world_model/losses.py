@@ -2,6 +2,7 @@
 
 from sb3_latent_safe.common.latent.world_model.losses import (
     RECON_LOSSES,
+    REWARD_TRANSFORMS,
     bernoulli_loss,
     bernoulli_targets,
     foreground_weights,
@@ -10,10 +11,13 @@ from sb3_latent_safe.common.latent.world_model.losses import (
     kl_balance_loss,
     masked_mean,
     reconstruction_loss,
+    symexp,
+    symlog,
 )
 
 __all__ = [
     "RECON_LOSSES",
+    "REWARD_TRANSFORMS",
     "bernoulli_loss",
     "bernoulli_targets",
     "foreground_weights",
@@ -22,4 +26,6 @@ __all__ = [
     "kl_balance_loss",
     "masked_mean",
     "reconstruction_loss",
+    "symexp",
+    "symlog",
 ]
