@@ -76,7 +76,7 @@ BASE: dict[str, Any] = QUICK_LANEKEEP.kwargs(batch_size=960, learning_rate=1e-4)
 IMAGINED = 16 * 16 * 15
 
 #: schedule name -> (batch_size, policy_update_interval); actor steps per env step = 40 / interval * 3840 / batch / 100
-SCHEDULES = {"s1.6": (960, 1), "s0.4": (IMAGINED, 1), "s0.1": (IMAGINED, 4)}
+SCHEDULES = {"s1.6": (960, 1), "s0.4": (IMAGINED, 1), "s0.2": (IMAGINED, 2), "s0.1": (IMAGINED, 4)}
 LEARNING_RATES = {"lr1e-4": 1e-4, "lr3e-5": 3e-5}
 
 
@@ -351,11 +351,11 @@ def report(args: Args) -> None:
         + ". Cells list the training seeds in order (seed 0 / 1 / 2). Collapsed: final training return < "
         f"{COLLAPSE_FRACTION} x the best trailing {COLLAPSE_WINDOW}-step window. Actor steps per env step: "
         "s1.6 = 4 minibatches of each imagination after every world-model update, s0.4 = one minibatch of fresh "
-        "imagination after every world-model update, s0.1 = one every 4. Eval EpCost: the mean cost of an evaluation "
-        "episode, which DS does not see. LaneKeep has no traffic: a cost of 1 is mostly the step that leaves the "
-        "road; tens are steps driven above the speed limit + 0.5 m/s (`traffic_violation`: every cost step of the "
-        "README main job's seed-0 model when run on two torch threads, EpCost 62.7, mean speed 13.1 m/s against the "
-        "12 m/s limit).",
+        "imagination after every world-model update, s0.2 = one every 2, s0.1 = one every 4. Eval EpCost: the mean "
+        "cost of an evaluation episode, which DS does not see. LaneKeep has no traffic: a cost of 1 is mostly the "
+        "step that leaves the road; tens are steps driven above the speed limit + 0.5 m/s (`traffic_violation`: "
+        "every cost step of the README main job's seed-0 model when run on two torch threads, EpCost 62.7, mean "
+        "speed 13.1 m/s against the 12 m/s limit).",
         "",
         "| row | seeds | final train return | collapsed | eval return | eval DS | eval RC % | routes completed | "
         "eval EpCost | entropy (end) | at a bound (end) |",

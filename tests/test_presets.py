@@ -78,6 +78,8 @@ def test_wm_rows_multiply_the_world_model_updates_and_keep_the_actor_steps(monke
     assert (wm3["collect_interval"], wm3["policy_update_interval"]) == (120, 3)
     # actor steps per env step: collect_interval / policy_update_interval, the same
     assert wm3["collect_interval"] / wm3["policy_update_interval"] == 40 / base["policy_update_interval"]
+    # s0.2: half the actor steps of s0.4 (one per 2 world-model updates; 6 at wm3)
+    assert ablation.row_overrides("s0.2_lr3e-5_minibatch_disc_spd_wm3")["policy_update_interval"] == 6
     schedule = ("collect_interval", "policy_update_interval")
     assert {k: v for k, v in wm3.items() if k not in schedule} == {k: v for k, v in base.items() if k not in schedule}
     for bad in ("s0.4_lr3e-5_wm", "s0.4_lr3e-5_wm0", "s0.4_lr3e-5_wmx"):
