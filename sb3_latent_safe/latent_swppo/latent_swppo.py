@@ -783,20 +783,19 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         ppo_grads = [p.grad.clone() if p.grad is not None else th.zeros_like(p) for p in actor_params]
         logs["diagnostics/actor_grad_norm_ppo"].append(float(th.linalg.vector_norm(th.stack([g.norm() for g in ppo_grads]))))
         actor_loss = loss
+        term_grads = {"ppo": ppo_grads}  # each term's gradient on the actor, before clipping
         if self.barrier_to_actor:
             (self.barrier_coef * barrier.total).backward(inputs=actor_params)
-            barrier_norms = [(p.grad - g).norm() for p, g in zip(actor_params, ppo_grads, strict=True) if p.grad is not None]
-            logs["diagnostics/actor_grad_norm_barrier"].append(float(th.linalg.vector_norm(th.stack(barrier_norms))))
+            term_grads["barrier"] = [
+                th.zeros_like(g) if p.grad is None else p.grad - g for p, g in zip(actor_params, ppo_grads, strict=True)
+            ]
+            barrier_norm = th.linalg.vector_norm(th.stack([g.norm() for g in term_grads["barrier"]]))
+            logs["diagnostics/actor_grad_norm_barrier"].append(float(barrier_norm))
             actor_loss = loss + self.barrier_coef * barrier.total
         pull = AdamPull.supported(self.policy.optimizer)
         if pull:  # the location's Jacobian at the weights before the step (a graph of its own: no .grad touched)
             locations = location(self.policy.get_distribution(data.observations)).mean(0)
             jacobians = AdamPull.location_jacobians(locations, actor_params)
-            term_grads = {"ppo": ppo_grads}
-            if self.barrier_to_actor:
-                term_grads["barrier"] = [
-                    th.zeros_like(g) if p.grad is None else p.grad - g for p, g in zip(actor_params, ppo_grads, strict=True)
-                ]
         total_norm = float(nn.utils.clip_grad_norm_(actor_critic_params, self.max_grad_norm))
         nn.utils.clip_grad_norm_(barrier_params, self.max_grad_norm)
         self.policy.optimizer.step()
