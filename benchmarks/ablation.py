@@ -20,7 +20,8 @@ Rows ending ``_disc`` train on the reward with the route-completion term discoun
 config ``reward_completion_discount``); every row is *evaluated* on the default reward, so the evaluation
 returns of all rows compare (DS, route completion and cost do not depend on the reward). Rows with ``_spd`` observe
 one more BEV channel, the ego's speed over the speed limit (env config ``bev_speed_channel``), in training and in
-the evaluation; rows with ``_end<m>`` draw the last ``m`` metres of the route the full lane width (env config
+the evaluation; rows with ``_time`` one more, the fraction of the time limit left (env config ``bev_time_channel``);
+rows with ``_end<m>`` draw the last ``m`` metres of the route the full lane width (env config
 ``bev_route_end_marker``).
 
 Per row: per seed the final training return (mean of the last 10 % of the curve), whether it collapsed (final <
@@ -93,7 +94,7 @@ def _unit_interval(row: str, part: str, text: str) -> float:
 def row_overrides(row: str) -> dict[str, Any]:
     """
     The overrides of :data:`BASE` that a row name spells:
-    ``<schedule>_<lr>[_<dist>][_<scale>][_b<coef>][_alpha<a>][_noslow][_disc][_spd][_end<m>][_cpw<weight>][_cal][_wm<k>][_symlog]``,
+    ``<schedule>_<lr>[_<dist>][_<scale>][_b<coef>][_alpha<a>][_noslow][_disc][_spd][_time][_end<m>][_cpw<weight>][_cal][_wm<k>][_symlog]``,
     e.g.
     ``s0.4_lr3e-5``, ``s0.4_lr3e-5_beta_minibatch``, ``s0.4_lr3e-5_b0.1``, ``s0.4_lr3e-5_disc_cpw10`` (``cpw``: the cost
     head's ``cost_pos_weight``; ``wm<k>``: k times the world-model updates per env step, ``collect_interval`` and
@@ -116,7 +117,7 @@ def row_overrides(row: str) -> dict[str, Any]:
     if rest[:1] and rest[0] in ("minibatch", "percentile", "none"):
         scale = rest.pop(0)
     for part in rest:
-        if part in ("disc", "spd") or part.startswith("end"):
+        if part in ("disc", "spd", "time") or part.startswith("end"):
             continue  # env settings: row_env_config (which checks end<m>)
         if part == "cal":
             # a marker, no override: the unsafe labels come from the calibrated cost probability, as they do since
@@ -150,10 +151,12 @@ def row_overrides(row: str) -> dict[str, Any]:
 
 def row_observation_config(row: str) -> dict[str, Any]:
     """The env config keys of a row's observation, the same in training and evaluation: ``_spd`` appends the
-    speed channel (``bev_speed_channel``, sb3_latent_safe/envs/safe_driving.py), ``_end<m>`` marks the route's end
-    (``bev_route_end_marker``)."""
+    speed channel (``bev_speed_channel``, sb3_latent_safe/envs/safe_driving.py), ``_time`` the time-left channel
+    (``bev_time_channel``), ``_end<m>`` marks the route's end (``bev_route_end_marker``)."""
     parts = row.split("_")[2:]
     config: dict[str, Any] = {"bev_speed_channel": True} if "spd" in parts else {}
+    if "time" in parts:
+        config["bev_time_channel"] = True
     for part in parts:
         if part.startswith("end"):
             try:

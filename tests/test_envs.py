@@ -350,6 +350,7 @@ def test_bad_action_is_rejected(action):
         ({"observation": {"type": "Kinematics"}}, "observation"),
         ({"acceleration_range": (1.0, 2.0)}, "acceleration_range"),
         ({"bev_speed_channel": 1}, "bev_speed_channel"),
+        ({"bev_time_channel": "yes"}, "bev_time_channel"),
     ],
 )
 def test_bad_config_is_named(config, match):
@@ -384,6 +385,26 @@ def test_speed_channel_reads_the_speed_over_the_limit(mode):
     assert levels == sorted(levels) and levels[-1] > SPEED_LEVEL_AT_LIMIT  # it speeds up past the limit
 
 
+def test_time_channel_reads_the_fraction_of_the_time_limit_left():
+    plain = gym.make("SafeBEV-LaneKeep-v0", config={"bev_size": 32, "bev_speed_channel": True})
+    env = gym.make(
+        "SafeBEV-LaneKeep-v0", config={"bev_size": 32, "bev_speed_channel": True, "bev_time_channel": True, "duration": 4.0}
+    )
+    channels = plain.observation_space.shape[-1]
+    assert env.observation_space.shape == (32, 32, channels + 1)
+    frame, _ = plain.reset(seed=0)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == env.observation_space.shape and obs.dtype == np.uint8
+    np.testing.assert_array_equal(obs[..., :channels], frame)  # picture and speed channel unchanged, time last
+    assert np.all(obs[..., -1] == 255)
+    levels, truncated = [], False
+    while not truncated:  # 4 s at 5 Hz: 20 steps, then the time limit
+        obs, _, terminated, truncated, _ = env.step(ScriptedDriver(env)())
+        assert not terminated and np.all(obs[..., -1] == obs[0, 0, -1])
+        levels.append(int(obs[0, 0, -1]))
+    assert levels == [round(255 * (20 - k) / 20) for k in range(1, 21)]  # 242, 230, ..., 13, 0 on the last step
+
+
 def test_semantic_mode_and_size():
     env = gym.make("SafeBEV-Highway-v0", config={"bev_mode": "semantic", "bev_size": 96})
     obs, _ = env.reset(seed=0)
@@ -409,6 +430,11 @@ def test_render_human_opens_a_window():
         "assert env.render() is None and env.unwrapped.viewer is not None and not env.unwrapped.viewer.offscreen\n"
         "env.close(); print('ok')\n"
     )
-    result = subprocess.run([sys.executable, "-c", code], env={**os.environ, "SDL_VIDEODRIVER": "dummy"},
-                            capture_output=True, text=True, timeout=120)
+    result = subprocess.run(
+        [sys.executable, "-c", code],
+        env={**os.environ, "SDL_VIDEODRIVER": "dummy"},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert result.returncode == 0 and result.stdout.strip().endswith("ok"), result.stderr[-2000:]

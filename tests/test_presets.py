@@ -63,6 +63,11 @@ def test_spd_rows_add_the_speed_channel_to_training_and_evaluation(monkeypatch):
     # the evaluation env gets the observation keys only: it is scored on the default reward
     assert ablation.row_observation_config("s0.4_lr3e-5_disc_spd") == {"bev_speed_channel": True}
     assert ablation.row_observation_config("s0.4_lr3e-5_disc") == {}
+    both = {"bev_speed_channel": True, "bev_time_channel": True}
+    assert ablation.row_observation_config("s0.4_lr3e-5_disc_spd_time") == both
+    assert ablation.row_overrides("s0.4_lr3e-5_minibatch_disc_spd_time_wm3") == ablation.row_overrides(
+        "s0.4_lr3e-5_minibatch_disc_spd_wm3"
+    )
     assert ablation.row_observation_config("s0.4_lr3e-5_end6") == {"bev_route_end_marker": 6.0}
     assert ablation.row_overrides("s0.4_lr3e-5_end6") == ablation.row_overrides("s0.4_lr3e-5")
     for bad in ("s0.4_lr3e-5_end", "s0.4_lr3e-5_endx", "s0.4_lr3e-5_end0"):

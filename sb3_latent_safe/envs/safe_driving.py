@@ -56,6 +56,12 @@ SAFE_DRIVING_DEFAULTS: dict[str, Any] = {
     # at the limit, 255 from 1.5x): a measurement the BEV cannot show at 1.6 m/px, where 12 and 13 m/s differ by 0.1 px
     # per step. Off by default: it changes the observation space.
     "bev_speed_channel": False,
+    # Append one uniform channel holding the fraction of the time limit left (255 at reset, 0 on the last step): the
+    # route-completion term and the truncation depend on the time left, so without it the value of a state is an
+    # average over the times it is reached at, which pays speeding (fast drivers reach a place early, with a large
+    # completion term ahead). Pardo et al., "Time Limits in Reinforcement Learning" (ICML 2018). After the speed
+    # channel when both are on. Off by default: it changes the observation space.
+    "bev_time_channel": False,
     # Draw the last this many metres of the route the full lane width (0: none), so the picture shows where the route,
     # and the route-completion term, ends. Off by default: it changes the observation.
     "bev_route_end_marker": 0.0,
@@ -85,7 +91,7 @@ class BEVObservation(ObservationType):
 
     def space(self) -> spaces.Box:
         height, width, channels = self.rasteriser.observation_shape
-        channels += 1 if self.env.config["bev_speed_channel"] else 0
+        channels += int(bool(self.env.config["bev_speed_channel"])) + int(bool(self.env.config["bev_time_channel"]))
         return spaces.Box(0, 255, shape=(height, width, channels), dtype=np.uint8)
 
     def observe(self) -> np.ndarray:
@@ -159,12 +165,14 @@ class SafeDrivingMixin:
                 f"config['simulation_frequency'] ({c['simulation_frequency']}) must be a multiple of "
                 f"config['policy_frequency'] ({c['policy_frequency']})"
             )
-        for key in ("reward_completion_bonus", "start_spread", "bev_speed_channel"):
+        for key in ("reward_completion_bonus", "start_spread", "bev_speed_channel", "bev_time_channel"):
             if not isinstance(c[key], (bool, np.bool_)):
                 raise ValueError(f"config[{key!r}] must be True or False, got {c[key]!r}")
         discount = c["reward_completion_discount"]
-        if isinstance(discount, (bool, np.bool_)) or not isinstance(discount, (int, float, np.integer, np.floating)) or not (
-            0.0 < discount <= 1.0
+        if (
+            isinstance(discount, (bool, np.bool_))
+            or not isinstance(discount, (int, float, np.integer, np.floating))
+            or not (0.0 < discount <= 1.0)
         ):
             raise ValueError(
                 f"config['reward_completion_discount'] must be in (0, 1] (1: the remaining steps undiscounted; "
@@ -176,8 +184,10 @@ class SafeDrivingMixin:
         if not 0 < c["initial_speed_ratio"] <= 1.5:
             raise ValueError(f"config['initial_speed_ratio'] must be in (0, 1.5], got {c['initial_speed_ratio']!r}")
         marker = c["bev_route_end_marker"]
-        if isinstance(marker, (bool, np.bool_)) or not isinstance(marker, (int, float, np.integer, np.floating)) or not (
-            np.isfinite(marker) and marker >= 0
+        if (
+            isinstance(marker, (bool, np.bool_))
+            or not isinstance(marker, (int, float, np.integer, np.floating))
+            or not (np.isfinite(marker) and marker >= 0)
         ):
             raise ValueError(
                 f"config['bev_route_end_marker'] must be a finite number of metres >= 0 (0: none), got {marker!r}"
@@ -400,11 +410,13 @@ class SafeDrivingMixin:
             "desired_speed": v_desired,
         }
 
+    def _time_limit_steps(self) -> int:
+        """The step at which the time limit truncates the episode (``time >= duration``)."""
+        return math.ceil(self.config["duration"] * self.config["policy_frequency"] - 1e-6)
+
     def _remaining_steps(self) -> int:
         """Steps left before the time limit truncates the episode (``self.time`` already counts this step)."""
-        frequency = self.config["policy_frequency"]
-        limit = math.ceil(self.config["duration"] * frequency - 1e-6)  # the step at which time >= duration
-        return max(0, limit - int(round(self.time * frequency)))
+        return max(0, self._time_limit_steps() - int(round(self.time * self.config["policy_frequency"])))
 
     # ----------------------------------------------------------------------------------------------------
     # Measurements
@@ -521,23 +533,26 @@ class SafeDrivingMixin:
             if o is not ego and not isinstance(o, Landmark) and not getattr(o, "is_stop_line", False)
         ]
         if others:
-            actors = np.array(
-                [[o.position[0], o.position[1], o.heading, o.LENGTH, o.WIDTH] for o in others], dtype=np.float64
-            )
+            actors = np.array([[o.position[0], o.position[1], o.heading, o.LENGTH, o.WIDTH] for o in others], dtype=np.float64)
             kinds = np.array([_ACTOR_CODES[_actor_kind_name(o)] for o in others], dtype=np.int64)
         else:
             actors, kinds = np.zeros((0, 5)), np.zeros((0,), dtype=np.int64)
         lights = self.traffic_lights
         stop_lines = np.array([[*light.segment(), light.state] for light in lights], dtype=np.float64) if lights else None
         frame = rasteriser.render(ego.position, ego.heading, ego.LENGTH, ego.WIDTH, actors, kinds, stop_lines)
-        if not self.config["bev_speed_channel"]:
+        levels = []
+        if self.config["bev_speed_channel"]:
+            state = self._route_state
+            limit = state.lane.speed_limit if state.lane.speed_limit is not None else 20.0
+            levels.append(min(255.0, round(SPEED_LEVEL_AT_LIMIT * max(0.0, state.speed_along) / limit)))
+        if self.config["bev_time_channel"]:
+            levels.append(round(255.0 * self._remaining_steps() / self._time_limit_steps()))
+        if not levels:
             return frame
-        state = self._route_state
-        limit = state.lane.speed_limit if state.lane.speed_limit is not None else 20.0
-        level = min(255.0, round(SPEED_LEVEL_AT_LIMIT * max(0.0, state.speed_along) / limit))
-        out = np.empty(frame.shape[:2] + (frame.shape[2] + 1,), dtype=np.uint8)
-        out[..., :-1] = frame
-        out[..., -1] = int(level)
+        out = np.empty(frame.shape[:2] + (frame.shape[2] + len(levels),), dtype=np.uint8)
+        out[..., : frame.shape[2]] = frame
+        for i, level in enumerate(levels):
+            out[..., frame.shape[2] + i] = int(level)
         return out
 
 
