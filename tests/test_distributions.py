@@ -118,6 +118,24 @@ def test_bounded_policies_act_inside_the_bounds_and_explore_by_themselves(action
     assert ((deterministic >= low) & (deterministic <= high)).all()
 
 
+def test_max_std_caps_the_bounded_normal_std_and_survives_save_load(tmp_path):
+    model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **{**TINY, "policy_kwargs": dict(net_arch=[32], max_std=0.5)})
+    features = th.randn(256, model.policy.world_model.feature_dim)
+    with th.no_grad():
+        std = model.policy.get_distribution(features).distribution.stddev
+    half = th.as_tensor((model.action_space.high - model.action_space.low) / 2)
+    # the head's outputs start near 0: std = half * (0.4 * sigmoid(2) + 0.1) = 0.45 half ranges, and never above 0.5
+    th.testing.assert_close(std / half, th.full_like(std, 0.4 * float(th.sigmoid(th.tensor(2.0))) + 0.1), atol=0.02, rtol=0)
+    with th.no_grad():
+        huge = model.policy.action_dist.proba_distribution(th.full((1, 4), 50.0)).distribution.stddev
+    th.testing.assert_close(huge / half, th.full_like(huge, 0.5))
+    model.save(tmp_path / "m.zip")
+    loaded = LatentSWPPO.load(tmp_path / "m.zip", device="cpu")
+    assert loaded.policy.max_std == 0.5 and loaded.policy.action_dist.max_std == 0.5
+    with th.no_grad():
+        th.testing.assert_close(loaded.policy.get_distribution(features).distribution.stddev, std)
+
+
 def test_default_is_bounded_normal_and_percentile():
     model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **TINY)
     assert model.policy.action_dist_name == "bounded_normal" and model.advantage_scale == "percentile"
@@ -146,6 +164,8 @@ def test_normalize_advantage_maps_onto_advantage_scale(normalize_advantage, adva
         (dict(slow_critic_rate=0.0), "slow_critic_rate must be in"),
         (dict(slow_critic_rate=0.1, policy_kwargs=dict(slow_critic=False)), "needs a policy with a slow critic"),
         (dict(policy_update_interval=0), "policy_update_interval must be an integer >= 1"),
+        (dict(policy_kwargs=dict(action_dist="beta", max_std=0.5)), "caps the std of 'bounded_normal' only"),
+        (dict(policy_kwargs=dict(max_std=0.05)), "max_std must be a number in"),
     ],
 )
 def test_conflicting_or_bad_options_name_the_argument(kwargs, match):

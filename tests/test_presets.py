@@ -116,6 +116,16 @@ def test_symlog_rows_change_the_reward_head_alone_and_combine_with_cpw(monkeypat
     WorldModelConfig(**both)  # a valid world-model config
 
 
+def test_maxstd_rows_cap_the_actor_std_and_change_nothing_else(monkeypatch):
+    monkeypatch.syspath_prepend(BENCHMARKS)
+    ablation = pytest.importorskip("ablation")
+    base = ablation.row_overrides("s0.4_lr3e-5_minibatch_disc_spd_time_wm3")
+    row = ablation.row_overrides("s0.4_lr3e-5_minibatch_disc_spd_time_wm3_maxstd0.5")
+    assert "max_std" not in base["policy_kwargs"]
+    assert row == {**base, "policy_kwargs": {**base["policy_kwargs"], "max_std": 0.5}}
+    assert row["policy_kwargs"]["action_dist"] == "bounded_normal"
+
+
 def test_trainmix_benchmark_preset_builds_the_benchmark_model(monkeypatch):
     monkeypatch.syspath_prepend(BENCHMARKS)
     monkeypatch.setattr(sys, "argv", ["learning_curves.py"])

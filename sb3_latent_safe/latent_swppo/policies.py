@@ -88,6 +88,9 @@ class BEVPolicy(ActorCriticPolicy):
         unbounded mean. The other distributions are bounded already: giving it with them is an error
     :param slow_critic: keep a slowly updated copy of the critic, :attr:`slow_critic` (updated by
         :meth:`update_slow_critic`); False: none (checkpoints from before the option)
+    :param max_std: for ``"bounded_normal"`` only: the largest std, as a fraction of the half range (None: DreamerV3's
+        1.0, where the std starts at 0.89). A smaller cap starts the actor less noisy (0.5: at 0.45), so that the
+        behaviour it trains on is closer to the deterministic one it is evaluated with
     """
 
     world_model: LatentWorldModel
@@ -110,6 +113,7 @@ class BEVPolicy(ActorCriticPolicy):
         action_dist: str = "clipped_gaussian",
         bounded_mean: bool | None = None,
         slow_critic: bool = False,
+        max_std: float | None = None,
     ):
         if use_sde:
             raise ValueError("BEVPolicy does not support gSDE: use_sde must be False")
@@ -121,8 +125,17 @@ class BEVPolicy(ActorCriticPolicy):
                 "bounded_mean only modifies 'clipped_gaussian'; drop it"
             )
         bounded_mean = bool(bounded_mean)
+        if max_std is not None:
+            if action_dist != "bounded_normal":
+                raise ValueError(
+                    f"max_std={max_std} was given with action_dist={action_dist!r}: it caps the std of 'bounded_normal' "
+                    "only; drop it or use action_dist='bounded_normal'"
+                )
+            if isinstance(max_std, bool) or not isinstance(max_std, (int, float)) or not 0.1 < max_std <= 1.0:
+                raise ValueError(f"max_std must be a number in (0.1, 1] (the std's floor is 0.1), got {max_std!r}")
         # set before super().__init__, which calls _build()
         self.action_dist_name = action_dist
+        self.max_std = None if max_std is None else float(max_std)
         if action_dist != "clipped_gaussian" and not (
             np.isfinite(action_space.low).all() and np.isfinite(action_space.high).all()
         ):
@@ -191,6 +204,7 @@ class BEVPolicy(ActorCriticPolicy):
             action_dist=self.action_dist_name,
             bounded_mean=self.bounded_mean if self.action_dist_name == "clipped_gaussian" else None,
             slow_critic=self.slow_critic is not None,
+            max_std=self.max_std,
         )
         return data
 
@@ -198,8 +212,11 @@ class BEVPolicy(ActorCriticPolicy):
         super()._build(lr_schedule)  # SB3's Gaussian head: replaced below for the bounded distributions
         if self.action_dist_name == "clipped_gaussian":
             return
-        dist_class = BoundedNormalDistribution if self.action_dist_name == "bounded_normal" else BetaDistribution
-        self.action_dist = dist_class(self.action_space)  # type: ignore[assignment, arg-type]
+        if self.action_dist_name == "bounded_normal":
+            std_range = {} if self.max_std is None else {"max_std": self.max_std}
+            self.action_dist = BoundedNormalDistribution(self.action_space, **std_range)  # type: ignore[assignment, arg-type]
+        else:
+            self.action_dist = BetaDistribution(self.action_space)  # type: ignore[assignment, arg-type]
         self.action_net = self.action_dist.proba_distribution_net(self.mlp_extractor.latent_dim_pi)  # type: ignore[call-arg]
         del self.log_std
         if self.ortho_init:
