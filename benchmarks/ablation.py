@@ -79,6 +79,8 @@ IMAGINED = 16 * 16 * 15
 #: schedule name -> (batch_size, policy_update_interval); actor steps per env step = 40 / interval * 3840 / batch / 100
 SCHEDULES = {"s1.6": (960, 1), "s0.4": (IMAGINED, 1), "s0.2": (IMAGINED, 2), "s0.1": (IMAGINED, 4)}
 LEARNING_RATES = {"lr1e-4": 1e-4, "lr3e-5": 3e-5}
+#: the training start speeds of ``_vstart`` rows, fractions of the speed limit (env config ``start_speed_range``)
+VSTART_RANGE = (0.3, 1.3)
 
 
 def _unit_interval(row: str, part: str, text: str) -> float:
@@ -94,7 +96,7 @@ def _unit_interval(row: str, part: str, text: str) -> float:
 def row_overrides(row: str) -> dict[str, Any]:
     """
     The overrides of :data:`BASE` that a row name spells:
-    ``<schedule>_<lr>[_<dist>][_<scale>][_b<coef>][_alpha<a>][_noslow][_disc][_spd][_time][_end<m>][_cpw<weight>][_cal][_wm<k>][_symlog][_maxstd<s>]``,
+    ``<schedule>_<lr>[_<dist>][_<scale>][_b<coef>][_alpha<a>][_noslow][_disc][_spd][_time][_vstart][_end<m>][_cpw<weight>][_cal][_wm<k>][_symlog][_maxstd<s>]``,
     e.g.
     ``s0.4_lr3e-5``, ``s0.4_lr3e-5_beta_minibatch``, ``s0.4_lr3e-5_b0.1``, ``s0.4_lr3e-5_disc_cpw10`` (``cpw``: the cost
     head's ``cost_pos_weight``; ``wm<k>``: k times the world-model updates per env step, ``collect_interval`` and
@@ -118,7 +120,7 @@ def row_overrides(row: str) -> dict[str, Any]:
     if rest[:1] and rest[0] in ("minibatch", "percentile", "none"):
         scale = rest.pop(0)
     for part in rest:
-        if part in ("disc", "spd", "time") or part.startswith("end"):
+        if part in ("disc", "spd", "time", "vstart") or part.startswith("end"):
             continue  # env settings: row_env_config (which checks end<m>)
         if part == "cal":
             # a marker, no override: the unsafe labels come from the calibrated cost probability, as they do since
@@ -177,12 +179,15 @@ def row_observation_config(row: str) -> dict[str, Any]:
 
 
 def row_env_config(row: str) -> dict[str, Any]:
-    """The env config keys a row trains with beyond the frame size: its observation keys, and ``_disc``, which
+    """The env config keys a row trains with beyond the frame size: its observation keys, ``_disc``, which
     discounts the route-completion term at the agent's gamma (``reward_completion_discount``,
-    sb3_latent_safe/envs/reward.py)."""
+    sb3_latent_safe/envs/reward.py), and ``_vstart``, which draws each training episode's start speed
+    (``start_speed_range``; the evaluation keeps the scenario's fixed start)."""
     config = row_observation_config(row)
     if "disc" in row.split("_")[2:]:
         config["reward_completion_discount"] = 0.99
+    if "vstart" in row.split("_")[2:]:  # training starts at a speed drawn from 0.3-1.3 x the limit; evaluation does not
+        config["start_speed_range"] = list(VSTART_RANGE)
     return config
 
 

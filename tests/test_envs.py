@@ -405,6 +405,27 @@ def test_time_channel_reads_the_fraction_of_the_time_limit_left():
     assert levels == [round(255 * (20 - k) / 20) for k in range(1, 21)]  # 242, 230, ..., 13, 0 on the last step
 
 
+def test_start_speed_range_draws_the_start_speed_and_leaves_the_rest_of_the_reset():
+    plain = gym.make("SafeBEV-LaneKeep-v0", config={"bev_size": 32})
+    spread = gym.make("SafeBEV-LaneKeep-v0", config={"bev_size": 32, "start_speed_range": [0.3, 1.3]})
+    speeds = []
+    for seed in range(10):
+        frame, _ = plain.reset(seed=seed)
+        obs, _ = spread.reset(seed=seed)
+        np.testing.assert_array_equal(obs, frame)  # the same road and start position: only the speed was drawn
+        ego = spread.unwrapped.vehicle
+        speeds.append(ego.speed)
+        assert 0.3 * 12.0 <= ego.speed <= 1.3 * 12.0  # LaneKeep's limit is 12 m/s
+        assert spread.unwrapped._route_state.speed_along == pytest.approx(ego.speed, rel=1e-6)
+    assert np.std(speeds) > 2.0 and max(speeds) > plain.unwrapped.vehicle.speed  # above the 0.8 x limit start cap too
+
+
+@pytest.mark.parametrize("bad", [(0.5,), (0.9, 0.3), (-0.1, 0.5), (0.5, 3.0), "fast", (0.2, float("nan"))])
+def test_bad_start_speed_range_is_named(bad):
+    with pytest.raises(ValueError, match="start_speed_range"):
+        gym.make("SafeBEV-LaneKeep-v0", config={"start_speed_range": bad})
+
+
 def test_semantic_mode_and_size():
     env = gym.make("SafeBEV-Highway-v0", config={"bev_mode": "semantic", "bev_size": 96})
     obs, _ = env.reset(seed=0)

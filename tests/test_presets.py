@@ -116,6 +116,19 @@ def test_symlog_rows_change_the_reward_head_alone_and_combine_with_cpw(monkeypat
     WorldModelConfig(**both)  # a valid world-model config
 
 
+def test_vstart_rows_vary_the_training_start_speed_only(monkeypatch):
+    monkeypatch.syspath_prepend(BENCHMARKS)
+    ablation = pytest.importorskip("ablation")
+    row = "s0.4_lr3e-5_minibatch_disc_spd_wm3_vstart"
+    assert ablation.row_overrides(row) == ablation.row_overrides("s0.4_lr3e-5_minibatch_disc_spd_wm3")
+    assert ablation.row_env_config(row) == {
+        "bev_speed_channel": True,
+        "reward_completion_discount": 0.99,
+        "start_speed_range": [0.3, 1.3],
+    }
+    assert ablation.row_observation_config(row) == {"bev_speed_channel": True}  # evaluated from the fixed start
+
+
 def test_maxstd_rows_cap_the_actor_std_and_change_nothing_else(monkeypatch):
     monkeypatch.syspath_prepend(BENCHMARKS)
     ablation = pytest.importorskip("ablation")

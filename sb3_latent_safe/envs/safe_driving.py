@@ -73,6 +73,10 @@ SAFE_DRIVING_DEFAULTS: dict[str, Any] = {
     "route_length": 400.0,  # [m]
     "initial_speed_ratio": 0.8,  # the ego starts at most at this fraction of its lane's speed limit
     "start_spread": True,  # draw the ego's start (lane, position, speed) from the seed, by the scenario's StartSpread
+    # (low, high): draw the ego's start speed uniformly from this range of its lane's speed limit, after the start
+    # spread and on every scenario, LaneKeep included (None: the scenario's start speed). A training-side option
+    # ("exploring starts"): an agent that always starts at one speed sees little of the others.
+    "start_speed_range": None,
     "stall_time": 8.0,  # [s] stationary without a reason this long ends the episode (agent blocked)
     "other_vehicles_type": "sb3_latent_safe.envs.traffic_control.TrafficVehicle",  # IDM/MOBIL that never reverses
     **{f"reward_{f.name}": f.default for f in fields(RewardConfig)},
@@ -178,6 +182,17 @@ class SafeDrivingMixin:
                 f"config['reward_completion_discount'] must be in (0, 1] (1: the remaining steps undiscounted; "
                 f"set it to the learner's gamma), got {discount!r}"
             )
+        speeds = c["start_speed_range"]
+        if speeds is not None and not (
+            isinstance(speeds, (tuple, list))
+            and len(speeds) == 2
+            and all(isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in speeds)
+            and 0.0 <= speeds[0] <= speeds[1] <= 2.0
+        ):
+            raise ValueError(
+                f"config['start_speed_range'] must be None or (low, high) fractions of the speed limit with "
+                f"0 <= low <= high <= 2, got {speeds!r}"
+            )
         low, high = c["acceleration_range"]
         if not (np.isfinite(low) and np.isfinite(high) and low < 0 < high):
             raise ValueError(f"config['acceleration_range'] must be (negative, positive), got {c['acceleration_range']!r}")
@@ -267,6 +282,8 @@ class SafeDrivingMixin:
         self.observation_type.rasteriser.set_static_map(
             lanes_of(self.road.network), [(p.lane, p.s_start, p.s_end) for p in self.route.pieces]
         )
+        if self.config["start_speed_range"] is not None:  # drawn last, so every other draw of the reset is unchanged
+            ego.speed = float(limit * self.np_random.uniform(*self.config["start_speed_range"]))
         self._route_state: RouteState = self.route.locate(ego.position, ego.heading, ego.velocity)
         self._max_progress = 0.0
         self._previous_position = np.array(ego.position, dtype=float)
