@@ -129,6 +129,14 @@ def test_vstart_rows_vary_the_training_start_speed_only(monkeypatch):
     assert ablation.row_observation_config(row) == {"bev_speed_channel": True}  # evaluated from the fixed start
 
 
+def test_dyn_rows_set_the_dynamics_gradient_only(monkeypatch):
+    monkeypatch.syspath_prepend(BENCHMARKS)
+    ablation = pytest.importorskip("ablation")
+    base = ablation.row_overrides("s0.4_lr3e-5_disc_spd")
+    assert ablation.row_overrides("s0.4_lr3e-5_disc_spd_dyn1") == {**base, "dynamics_coef": 1.0}
+    assert ablation.row_env_config("s0.4_lr3e-5_disc_spd_dyn1") == ablation.row_env_config("s0.4_lr3e-5_disc_spd")
+
+
 def test_maxstd_rows_cap_the_actor_std_and_change_nothing_else(monkeypatch):
     monkeypatch.syspath_prepend(BENCHMARKS)
     ablation = pytest.importorskip("ablation")

@@ -13,7 +13,9 @@ One iteration of ``learn()`` (docs/design.md section 5):
    ``imagination_horizon`` (H) steps afresh from every posterior state of that batch into the
    :class:`ImaginationBuffer` (:meth:`_imagine`, see :mod:`.imagination`), scale the advantages
    (``advantage_scale``), then ``n_epochs`` of PPO minibatches on ``_policy_loss`` (Eq. 10, 13, 14) +
-   ``barrier_coef * _barrier_loss`` (Eq. 9, 12).
+   ``barrier_coef * _barrier_loss`` (Eq. 9, 12), and, when ``dynamics_coef > 0``, ``dynamics_coef *
+   _dynamics_loss``: the negative ``dynamics_horizon``-step imagined return, differentiated through the world model
+   into each action (DreamerV1/V2's actor gradient for continuous actions; not in the paper).
 
 The actor's learning per env step is ``collect_interval / policy_update_interval * n_epochs * ceil(B * L * H /
 batch_size) / n_steps`` actor steps times the learning rate. With one epoch and one minibatch (``batch_size = B *
@@ -162,6 +164,11 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
     :param unsafe_threshold: a latent state is labelled unsafe when the cost head's probability exceeds this (the
         calibrated probability, ``LatentWorldModel.cost_probability``: ``cost_pos_weight`` does not move the labels)
     :param barrier_kwargs: ``net_arch`` and ``activation_fn`` of the barrier network
+    :param dynamics_coef: weight of :meth:`_dynamics_loss` in the actor's loss (default 0: off, PPO's gradient only).
+        The PPO term credits an action only through the noisy advantage of the sample taken; this term gives every
+        imagined state the derivative of its imagined return with respect to its action, through the frozen world
+        model (DreamerV1/V2 train continuous actors this way). Not in the paper
+    :param dynamics_horizon: imagined steps of that return, bootstrapped with the critic
     :param _init_setup_model: build the networks now (SB3's ``load`` passes False)
     """
 
@@ -225,6 +232,8 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         alpha: float = 0.2,
         unsafe_threshold: float = 0.5,
         barrier_kwargs: dict[str, Any] | None = None,
+        dynamics_coef: float = 0.0,
+        dynamics_horizon: int = 5,
         _init_setup_model: bool = True,
     ):
         # PPO.__init__ only adds checks of batch_size against n_steps * n_envs, which count real steps here, not
@@ -278,6 +287,8 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         self.advantage_scale = advantage_scale
         self.policy_update_interval = policy_update_interval
         self.slow_critic_rate = slow_critic_rate
+        self.dynamics_coef = dynamics_coef
+        self.dynamics_horizon = dynamics_horizon
         if _init_setup_model:
             # A new model gets the bounded distribution and the slow critic unless told otherwise. SB3's load() passes
             # False and restores the saved policy_kwargs: a checkpoint from before these options has neither key, and
@@ -306,6 +317,7 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
             "collect_interval",
             "sequence_batch_size",
             "policy_update_interval",
+            "dynamics_horizon",
         )
         for name in names:
             value = getattr(self, name)
@@ -353,6 +365,10 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         _check(
             self.slow_critic_rate is None or 0.0 < self.slow_critic_rate <= 1.0,
             f"slow_critic_rate must be in (0, 1] or None (no slow critic), got {self.slow_critic_rate}",
+        )
+        _check(
+            isinstance(self.dynamics_coef, (int, float)) and np.isfinite(self.dynamics_coef) and self.dynamics_coef >= 0.0,
+            f"dynamics_coef must be a finite number >= 0 (0: off), got {self.dynamics_coef!r}",
         )
         _check(self.eta > 0.0, f"eta must be > 0 (the margin of Eq. 9), got {self.eta}")
         _check(0.0 < self.alpha <= 1.0, f"alpha must be in (0, 1] (the class-K slope of Eq. 7), got {self.alpha}")
@@ -434,7 +450,8 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
                 "policy_kwargs=dict(slow_critic=True), or slow_critic_rate=None"
             )
         #: which loss term moves the actor's location (diagnostics ``action<d>_pull_<term>``); not saved
-        self._actor_pull = AdamPull(("ppo", "barrier") if self.barrier_to_actor else ("ppo",))
+        terms = ("ppo", "barrier") if self.barrier_to_actor else ("ppo",)
+        self._actor_pull = AdamPull(terms + (("dynamics",) if self.dynamics_coef > 0 else ()))
         self.replay_buffer = SequenceReplayBuffer(
             max(self.buffer_size // self.n_envs, self.chunk_length),
             self.observation_space,  # type: ignore[arg-type]
@@ -753,6 +770,40 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         b_states = th.cat([b_prev, barrier(next_features.detach())])  # (2N,): classification terms, no actor path
         return barrier_loss(b_states, unsafe, b_prev, b_next, self.eta, self.alpha)
 
+    def _dynamics_loss(self, features: th.Tensor, weights: th.Tensor) -> th.Tensor:
+        """
+        The negative imagined return of ``dynamics_horizon`` steps from each state, differentiable in the actions.
+
+        From each imagined state (detached) the actor takes fresh reparameterised actions, the prior means
+        (``img_step(sample=False)``, as the barrier's step) carry the state on with the world-model weights frozen,
+        and the return ``sum_j gamma^j w_j r_hat(z_{j+1}) + gamma^n w_n v(z_n)`` (``w_j`` the continuation
+        probabilities' product, ``v`` the critic, frozen too) is averaged with the states' continuation weights and
+        divided by ``max(1, S)``, DreamerV3's return scale (``S`` is kept for every ``advantage_scale``), so that
+        ``dynamics_coef`` weighs it against the PPO term the same way at every return size.
+
+        :param features: latent features of the minibatch's imagined states ``(N, F)``
+        :param weights: their continuation weights ``(N,)``
+        :return: the loss, with gradients to the actor only (the critic is frozen; callers backpropagate into the
+            actor's parameters)
+        """
+        policy, world_model = self.policy, self.policy.world_model
+        critic = nn.ModuleList([policy.mlp_extractor.value_net, policy.value_net])
+        state = policy.latent_state(features.detach())
+        current = features.detach()
+        total = th.zeros(current.shape[0], device=current.device)
+        discount = th.ones_like(total)
+        with frozen(world_model), frozen(critic):
+            for _ in range(self.dynamics_horizon):
+                actions = policy.get_distribution(current).get_actions()
+                state = world_model.rssm.img_step(state, actions, sample=False)
+                current = world_model.features(state)
+                total = total + discount * world_model.reward(current)
+                discount = discount * self.gamma * world_model.continuation_probability(current)
+            total = total + discount * policy.predict_values(current).flatten()
+        low, high = self._return_percentiles
+        mean_return = (weights * total).sum() / weights.sum().clamp(min=1e-8)
+        return -mean_return / max(1.0, high - low)
+
     def _minibatch_size(self) -> int:
         """``batch_size``, or every imagined step of an update when it is None."""
         return self.batch_size or self.sequence_batch_size * self.chunk_length * self.imagination_horizon
@@ -784,14 +835,25 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         logs["diagnostics/actor_grad_norm_ppo"].append(float(th.linalg.vector_norm(th.stack([g.norm() for g in ppo_grads]))))
         actor_loss = loss
         term_grads = {"ppo": ppo_grads}  # each term's gradient on the actor, before clipping
+        so_far = ppo_grads  # the actor's accumulated .grad before the next term
+
+        def add_term(name: str, term: th.Tensor) -> None:
+            nonlocal so_far
+            term.backward(inputs=actor_params)
+            now = [th.zeros_like(g) if p.grad is None else p.grad.clone() for p, g in zip(actor_params, so_far, strict=True)]
+            term_grads[name] = [n - g for n, g in zip(now, so_far, strict=True)]
+            so_far = now
+            norm = th.linalg.vector_norm(th.stack([g.norm() for g in term_grads[name]]))
+            logs[f"diagnostics/actor_grad_norm_{name}"].append(float(norm))
+
         if self.barrier_to_actor:
-            (self.barrier_coef * barrier.total).backward(inputs=actor_params)
-            term_grads["barrier"] = [
-                th.zeros_like(g) if p.grad is None else p.grad - g for p, g in zip(actor_params, ppo_grads, strict=True)
-            ]
-            barrier_norm = th.linalg.vector_norm(th.stack([g.norm() for g in term_grads["barrier"]]))
-            logs["diagnostics/actor_grad_norm_barrier"].append(float(barrier_norm))
+            add_term("barrier", self.barrier_coef * barrier.total)
             actor_loss = loss + self.barrier_coef * barrier.total
+        if self.dynamics_coef > 0:
+            dynamics = self._dynamics_loss(data.observations, data.weights)
+            add_term("dynamics", self.dynamics_coef * dynamics)
+            actor_loss = actor_loss + self.dynamics_coef * dynamics
+            logs["train/dynamics_loss"].append(dynamics.item())
         pull = AdamPull.supported(self.policy.optimizer)
         if pull:  # the location's Jacobian at the weights before the step (a graph of its own: no .grad touched)
             locations = location(self.policy.get_distribution(data.observations)).mean(0)
