@@ -8,8 +8,10 @@ evaluation seed's episode at ``--slow`` x its usual target speed for ``--phase-s
 (and the next seed the other way round), the model filters the frames with the actions the driver took, and at every
 step the actor's deterministic throttle (action 0) location is set beside the ego's speed minus the desired speed.
 
-Reported: the least-squares slope of the location on the speed error (negative: feedback), their correlation, and
-the mean location per speed-error bin. With ``--pull-repeats K`` also the PPO term's pull on the throttle location
+Reported: the least-squares slope of the location on the speed error (negative: feedback), their correlation, the
+mean location per speed-error bin, and how well the latent features the actor reads hold the speed: the R^2 of a
+ridge regression (lambda 1) of the speed on the features, fitted on every other step and scored on the rest (an
+actor can only feed back what its input shows). With ``--pull-repeats K`` also the PPO term's pull on the throttle location
 per bin: from every driven state the algorithm imagines as in training (its ``_store``: GAE on the imagined rows,
 scaled as its ``advantage_scale`` says), and the surrogate's descent direction at ratio 1 on the location,
 ``sum_k w_k A_k (a_k - loc_k) / std_k**2 / sum_k w_k`` over the start state's imagined steps (positive: towards more
@@ -79,15 +81,16 @@ def make_env(args: Args) -> gym.Env:
     return gym.make(args.env_id, **({"config": config} if config else {}))
 
 
-def drive(model, env: gym.Env, args: Args) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per step of the scripted drives: speed minus desired speed [m/s], the actor's throttle location, the features."""
+def drive(model, env: gym.Env, args: Args) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per step of the scripted drives: speed minus desired speed [m/s], the actor's throttle location, the features
+    and the speed [m/s]."""
     wanted, got = model.observation_space.shape, env.observation_space.shape
     if sorted(wanted) != sorted(got):  # the model's space may be channel-first
         raise SystemExit(
             f"the model observes {wanted}, the env gives {got}: pass the --bev-size, --speed-channel and "
             "--time-channel it was trained with"
         )
-    errors, throttles, features = [], [], []
+    errors, throttles, features, speeds = [], [], [], []
     for i, seed in enumerate(args.seeds):
         factors = (args.slow, args.fast) if i % 2 == 0 else (args.fast, args.slow)
         obs, _ = env.reset(seed=seed)
@@ -108,11 +111,12 @@ def drive(model, env: gym.Env, args: Args) -> tuple[np.ndarray, np.ndarray, np.n
             if desired is None:
                 desired = unwrapped._last_outcome["desired_speed"]
             errors.append(speed - desired)
+            speeds.append(speed)
             state = (belief, stoch, action[None].astype(np.float32))  # the filter sees the action taken
             start = np.zeros(1, dtype=bool)
             if terminated or truncated:
                 break
-    return np.array(errors), np.array(throttles), np.array(features, dtype=np.float32)
+    return np.array(errors), np.array(throttles), np.array(features, dtype=np.float32), np.array(speeds)
 
 
 def throttle_pull(model, features: np.ndarray, repeats: int, seed: int = 0) -> np.ndarray:
@@ -147,6 +151,15 @@ def throttle_pull(model, features: np.ndarray, repeats: int, seed: int = 0) -> n
     return total / repeats
 
 
+def speed_r2(features: np.ndarray, speeds: np.ndarray, ridge: float = 1.0) -> float:
+    """Held-out R^2 of a ridge regression of ``speeds`` on ``features`` (fit on even steps, scored on odd ones)."""
+    inputs = np.c_[features, np.ones(len(features))].astype(np.float64)
+    fit, score = inputs[::2], inputs[1::2]
+    weights = np.linalg.solve(fit.T @ fit + ridge * np.eye(fit.shape[1]), fit.T @ speeds[::2])
+    residual = speeds[1::2] - score @ weights
+    return float(1.0 - residual.var() / speeds[1::2].var()) if speeds[1::2].var() > 0 else float("nan")
+
+
 def binned(errors: np.ndarray, values: np.ndarray) -> dict[str, float]:
     out = {}
     for low, high in BINS:
@@ -178,22 +191,25 @@ def main(argv: list[str] | None = None) -> None:
         f"way round), seeds {args.seeds}; per step, the actor's deterministic throttle location against the ego's "
         "speed minus the desired speed. Slope: least squares, per m/s (negative: it brakes when fast).",
         "",
-        "| model | steps | slope per m/s | corr | "
+        "| model | steps | speed R^2 from the features | slope per m/s | corr | "
         + " | ".join(f"mean location at {b} m/s" for b in bins)
         + "".join(f" | PPO pull at {b} m/s" for b in bins if args.pull_repeats)
         + " |",
-        "|---|---|---|---|" + "---|" * len(bins) * (2 if args.pull_repeats else 1),
+        "|---|---|---|---|---|" + "---|" * len(bins) * (2 if args.pull_repeats else 1),
     ]
     for path in args.models:
         model = get_algorithm(args.algo).load(path, device="cpu")
-        errors, throttles, features = drive(model, env, args)
+        errors, throttles, features, speeds = drive(model, env, args)
         result = summarise(errors, throttles)
         name = os.path.join(*os.path.normpath(path).split(os.sep)[-3:-1])
         cells = " | ".join(f"{result[b]:+.2f}" for b in bins)
         if args.pull_repeats:
             pulls = binned(errors, throttle_pull(model, features, args.pull_repeats))
             cells += " | " + " | ".join(f"{pulls[b]:+.3f}" for b in bins)
-        lines.append(f"| {name} | {result['steps']:.0f} | {result['slope']:+.3f} | {result['corr']:+.2f} | {cells} |")
+        decoded = speed_r2(features, speeds)
+        lines.append(
+            f"| {name} | {result['steps']:.0f} | {decoded:.3f} | {result['slope']:+.3f} | {result['corr']:+.2f} | {cells} |"
+        )
         print(lines[-1], flush=True)
     env.close()
     command = (

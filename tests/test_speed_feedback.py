@@ -23,6 +23,14 @@ def test_slope_and_bins_of_a_known_feedback():
     assert flat["slope"] == pytest.approx(0.0, abs=1e-12) and np.isnan(flat["corr"])
 
 
+def test_speed_r2_of_features_that_hold_the_speed_and_of_noise():
+    rng = np.random.default_rng(0)
+    speeds = rng.uniform(3.0, 15.0, 200)
+    holding = np.c_[0.1 * speeds + 0.01 * rng.normal(size=200), rng.normal(size=(200, 5))]
+    assert speed_feedback.speed_r2(holding, speeds) > 0.99
+    assert speed_feedback.speed_r2(rng.normal(size=(200, 6)), speeds) < 0.2
+
+
 @pytest.fixture
 def untrained_model(tmp_path):
     env = gym.make("SafeBEV-LaneKeep-v0", config={"bev_size": 32, "bev_speed_channel": True})
@@ -44,7 +52,7 @@ def test_a_run_writes_one_row_per_model_with_the_pull(tmp_path, untrained_model)
     rows = [row for row in rows if not row.startswith("| model")]
     assert len(rows) == 2 and rows[0] == rows[1]  # the same model twice: the same figures
     cells = [cell.strip() for cell in rows[0].split("|")[1:-1]]
-    assert cells[1] == "24" and len(cells) == 4 + 2 * len(speed_feedback.BINS)  # 2 seeds x 2 phases x 6 steps
+    assert cells[1] == "24" and len(cells) == 5 + 2 * len(speed_feedback.BINS)  # 2 seeds x 2 phases x 6 steps
     assert "--pull-repeats 1" in out.read_text()
 
 
