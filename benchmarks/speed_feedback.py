@@ -18,6 +18,10 @@ scaled as its ``advantage_scale`` says), and the surrogate's descent direction a
 throttle), is averaged over the start states of each bin and K imaginations (bounded and clipped normal actors). A
 pull that is positive when fast says the imagined advantages pay speeding; one that falls with the speed error, but
 a location that does not, says the actor has not learnt what its advantages say.
+With ``--return-gradient H`` also the world model's own incentive: the derivative of the imagined ``H``-step return
+(the deterministic policy after the first action, prior means, the critic's bootstrap at ``H``) with respect to the
+first action's throttle, per bin, split into the rewards' part and the bootstrap's part. Positive when fast: the
+model or the critic pays speeding, and any actor trained on it speeds.
 
     python benchmarks/speed_feedback.py --models <run>/model.zip [...] --bev-size 32 --speed-channel --out <result.md>
 """
@@ -64,6 +68,8 @@ class Args:
     """steps per phase (an episode that ends earlier ends the seed's drive)"""
     pull_repeats: int = 0
     """imaginations for the PPO term's pull per bin (0: skip it)"""
+    return_gradient: int = 0
+    """horizon of the imagined return whose throttle derivative is reported per bin (0: skip it)"""
     out: str = ""
     """Markdown result to write ('' to skip)"""
 
@@ -160,6 +166,32 @@ def speed_r2(features: np.ndarray, speeds: np.ndarray, ridge: float = 1.0) -> fl
     return float(1.0 - residual.var() / speeds[1::2].var()) if speeds[1::2].var() > 0 else float("nan")
 
 
+def return_gradient(model, features: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Per start state, the derivative of the imagined ``horizon``-step return with respect to the first action's
+    throttle: the rewards' part and the critic bootstrap's part. The first action is the policy's location, the
+    later ones the locations at the imagined states, all states the prior's means.
+    """
+    policy, world_model = model.policy, model.policy.world_model
+    start = th.as_tensor(features)
+    with th.no_grad():
+        first = location(policy.get_distribution(start))
+    first.requires_grad_(True)
+    state = world_model.rssm.img_step(policy.latent_state(start), first, sample=False)
+    current = world_model.features(state)
+    rewards = world_model.reward(current)
+    discount = model.gamma * world_model.continuation_probability(current)
+    for _ in range(horizon - 1):
+        state = world_model.rssm.img_step(state, location(policy.get_distribution(current)), sample=False)
+        current = world_model.features(state)
+        rewards = rewards + discount * world_model.reward(current)
+        discount = discount * model.gamma * world_model.continuation_probability(current)
+    bootstrap = discount * policy.predict_values(current).flatten()
+    from_rewards = th.autograd.grad(rewards.sum(), first, retain_graph=True)[0][:, 0]
+    from_bootstrap = th.autograd.grad(bootstrap.sum(), first)[0][:, 0]
+    return from_rewards.numpy(), from_bootstrap.numpy()
+
+
 def binned(errors: np.ndarray, values: np.ndarray) -> dict[str, float]:
     out = {}
     for low, high in BINS:
@@ -194,8 +226,9 @@ def main(argv: list[str] | None = None) -> None:
         "| model | steps | speed R^2 from the features | slope per m/s | corr | "
         + " | ".join(f"mean location at {b} m/s" for b in bins)
         + "".join(f" | PPO pull at {b} m/s" for b in bins if args.pull_repeats)
+        + "".join(f" | d return / d throttle at {b} m/s: rewards / bootstrap" for b in bins if args.return_gradient)
         + " |",
-        "|---|---|---|---|---|" + "---|" * len(bins) * (2 if args.pull_repeats else 1),
+        "|---|---|---|---|---|" + "---|" * len(bins) * (1 + bool(args.pull_repeats) + bool(args.return_gradient)),
     ]
     for path in args.models:
         model = get_algorithm(args.algo).load(path, device="cpu")
@@ -206,6 +239,10 @@ def main(argv: list[str] | None = None) -> None:
         if args.pull_repeats:
             pulls = binned(errors, throttle_pull(model, features, args.pull_repeats))
             cells += " | " + " | ".join(f"{pulls[b]:+.3f}" for b in bins)
+        if args.return_gradient:
+            from_rewards, from_bootstrap = return_gradient(model, features, args.return_gradient)
+            rewards, bootstraps = binned(errors, from_rewards), binned(errors, from_bootstrap)
+            cells += " | " + " | ".join(f"{rewards[b]:+.2f} / {bootstraps[b]:+.2f}" for b in bins)
         decoded = speed_r2(features, speeds)
         lines.append(
             f"| {name} | {result['steps']:.0f} | {decoded:.3f} | {result['slope']:+.3f} | {result['corr']:+.2f} | {cells} |"
@@ -220,6 +257,7 @@ def main(argv: list[str] | None = None) -> None:
         + (" --time-channel" if args.time_channel else "")
         + (f" --algo {args.algo}" if args.algo != "latent_swppo" else "")
         + (f" --pull-repeats {args.pull_repeats}" if args.pull_repeats else "")
+        + (f" --return-gradient {args.return_gradient}" if args.return_gradient else "")
     )
     lines += ["", "```bash", command, "```"]
     text = "\n".join(lines) + "\n"

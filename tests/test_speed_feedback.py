@@ -4,9 +4,11 @@ row per model with the PPO term's pull per speed bin."""
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch as th
 from benchmark_scripts import load
 from helpers import tiny_latent
 
+from sb3_latent_safe.common.distributions import location
 from sb3_latent_safe.latent_swppo import LatentSWPPO
 
 speed_feedback = load("speed_feedback")
@@ -45,15 +47,37 @@ def test_a_run_writes_one_row_per_model_with_the_pull(tmp_path, untrained_model)
     speed_feedback.main(
         [
             "--models", str(untrained_model), str(untrained_model), "--bev-size", "32", "--speed-channel",
-            "--seeds", "0", "1", "--phase-steps", "6", "--pull-repeats", "1", "--out", str(out),
+            "--seeds", "0", "1", "--phase-steps", "6", "--pull-repeats", "1", "--return-gradient", "3",
+            "--out", str(out),
         ]
     )  # fmt: skip
     rows = [line for line in out.read_text().splitlines() if line.startswith("| ") and "model.zip" not in line]
     rows = [row for row in rows if not row.startswith("| model")]
     assert len(rows) == 2 and rows[0] == rows[1]  # the same model twice: the same figures
     cells = [cell.strip() for cell in rows[0].split("|")[1:-1]]
-    assert cells[1] == "24" and len(cells) == 5 + 2 * len(speed_feedback.BINS)  # 2 seeds x 2 phases x 6 steps
-    assert "--pull-repeats 1" in out.read_text()
+    assert cells[1] == "24" and len(cells) == 5 + 3 * len(speed_feedback.BINS)  # 2 seeds x 2 phases x 6 steps
+    assert "--pull-repeats 1 --return-gradient 3" in out.read_text()
+    assert all(" / " in cell for cell in cells[-len(speed_feedback.BINS) :])  # rewards / bootstrap per bin
+
+
+def test_the_return_gradient_is_the_derivative_of_the_imagined_return(untrained_model):
+    model = LatentSWPPO.load(untrained_model, device="cpu")
+    features = th.randn(8, model.policy.world_model.feature_dim)
+    from_rewards, from_bootstrap = speed_feedback.return_gradient(model, features.numpy(), horizon=1)
+    # one step, by central differences on the first throttle: reward(z_1) and gamma * p(z_1) * v(z_1)
+    policy, world_model = model.policy, model.policy.world_model
+
+    def parts(shift: float) -> tuple[th.Tensor, th.Tensor]:
+        with th.no_grad():
+            actions = location(policy.get_distribution(features)).clone()
+            actions[:, 0] += shift
+            nxt = world_model.features(world_model.rssm.img_step(policy.latent_state(features), actions, sample=False))
+            boot = model.gamma * world_model.continuation_probability(nxt) * policy.predict_values(nxt).flatten()
+            return world_model.reward(nxt), boot
+
+    (r_up, b_up), (r_down, b_down) = parts(1e-3), parts(-1e-3)
+    np.testing.assert_allclose(from_rewards, ((r_up - r_down) / 2e-3).numpy(), rtol=0.02, atol=1e-4)
+    np.testing.assert_allclose(from_bootstrap, ((b_up - b_down) / 2e-3).numpy(), rtol=0.02, atol=1e-4)
 
 
 def test_a_model_trained_on_other_frames_is_refused(untrained_model):
