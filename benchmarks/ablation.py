@@ -96,7 +96,7 @@ def _unit_interval(row: str, part: str, text: str) -> float:
 def row_overrides(row: str) -> dict[str, Any]:
     """
     The overrides of :data:`BASE` that a row name spells:
-    ``<schedule>_<lr>[_<dist>][_<scale>][_b<coef>][_alpha<a>][_noslow][_disc][_spd][_time][_vstart][_end<m>][_cpw<weight>][_cal][_wm<k>][_symlog][_maxstd<s>][_dyn<c>]``,
+    ``<schedule>_<lr>[_<dist>][_<scale>][_b<coef>][_alpha<a>][_noslow][_disc][_spd][_time][_vstart[<low>-<high>]][_end<m>][_cpw<weight>][_cal][_wm<k>][_symlog][_maxstd<s>][_dyn<c>]``,
     e.g.
     ``s0.4_lr3e-5``, ``s0.4_lr3e-5_beta_minibatch``, ``s0.4_lr3e-5_b0.1``, ``s0.4_lr3e-5_disc_cpw10`` (``cpw``: the cost
     head's ``cost_pos_weight``; ``wm<k>``: k times the world-model updates per env step, ``collect_interval`` and
@@ -121,7 +121,7 @@ def row_overrides(row: str) -> dict[str, Any]:
     if rest[:1] and rest[0] in ("minibatch", "percentile", "none"):
         scale = rest.pop(0)
     for part in rest:
-        if part in ("disc", "spd", "time", "vstart") or part.startswith("end"):
+        if part in ("disc", "spd", "time") or part.startswith(("end", "vstart")):
             continue  # env settings: row_env_config (which checks end<m>)
         if part == "cal":
             # a marker, no override: the unsafe labels come from the calibrated cost probability, as they do since
@@ -189,9 +189,23 @@ def row_env_config(row: str) -> dict[str, Any]:
     config = row_observation_config(row)
     if "disc" in row.split("_")[2:]:
         config["reward_completion_discount"] = 0.99
-    if "vstart" in row.split("_")[2:]:  # training starts at a speed drawn from 0.3-1.3 x the limit; evaluation does not
-        config["start_speed_range"] = list(VSTART_RANGE)
+    for part in row.split("_")[2:]:  # training starts at a drawn speed; the evaluation does not
+        if part.startswith("vstart"):
+            config["start_speed_range"] = vstart_range(row, part)
     return config
+
+
+def vstart_range(row: str, part: str) -> list[float]:
+    """``vstart``: :data:`VSTART_RANGE`; ``vstart<low>-<high>``: that range of the speed limit, e.g. vstart0.6-1.2."""
+    if part == "vstart":
+        return list(VSTART_RANGE)
+    try:
+        low, high = (float(x) for x in part[len("vstart") :].split("-"))
+    except ValueError:
+        low = high = float("nan")
+    if not 0.0 <= low <= high <= 2.0:
+        raise ValueError(f"row {row!r}: part {part!r} must be vstart or vstart<low>-<high> with 0 <= low <= high <= 2")
+    return [low, high]
 
 
 def stage_rows(stage: str, schedule: str, chosen: str) -> list[str]:

@@ -127,6 +127,11 @@ def test_vstart_rows_vary_the_training_start_speed_only(monkeypatch):
         "start_speed_range": [0.3, 1.3],
     }
     assert ablation.row_observation_config(row) == {"bev_speed_channel": True}  # evaluated from the fixed start
+    centred = ablation.row_env_config("s0.4_lr3e-5_minibatch_disc_spd_wm3_vstart0.6-1.2")
+    assert centred["start_speed_range"] == [0.6, 1.2]
+    for bad in ("vstart1.2-0.6", "vstartx", "vstart0.5-3"):
+        with pytest.raises(ValueError, match="vstart<low>-<high>"):
+            ablation.learning_curves_argv(f"s0.4_lr3e-5_{bad}", 0, ablation.parse_args([]))
 
 
 def test_dyn_rows_set_the_dynamics_gradient_only(monkeypatch):
