@@ -144,12 +144,8 @@ def throttle_pull(model, features: np.ndarray, repeats: int, seed: int = 0) -> n
                 slow_values=model.slow_critic_rate is not None,
             )
             model._store(imagined)
-            advantages = th.as_tensor(model.imagination_buffer.advantages).T  # (n, H)
-            if model.advantage_scale == "minibatch":
-                advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-            elif model.advantage_scale == "percentile":
-                low, high = model._return_percentiles
-                advantages = advantages / max(1.0, high - low)
+            # scaled as the PPO term scales them
+            advantages = model._scaled_advantages(th.as_tensor(model.imagination_buffer.advantages).T)  # (N, H)
             score = (imagined.actions[..., 0] - imagined.locations[..., 0]) / imagined.stds[..., 0].pow(2)
             per_start = (imagined.weights * advantages * score).sum(1) / imagined.weights.sum(1)
             count = min(n, len(features) - first)

@@ -167,12 +167,8 @@ def ppo_pull(model, features: np.ndarray, repeats: int, seed: int) -> np.ndarray
     for _ in range(repeats):
         imagined = imagine(policy, start, model.imagination_horizon, slow_values=model.slow_critic_rate is not None)
         model._store(imagined)
-        advantages = th.as_tensor(model.imagination_buffer.advantages).T  # (N, H)
-        if model.advantage_scale == "minibatch":
-            advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-        elif model.advantage_scale == "percentile":
-            low, high = model._return_percentiles
-            advantages = advantages / max(1.0, high - low)
+        # scaled as the PPO term scales them
+        advantages = model._scaled_advantages(th.as_tensor(model.imagination_buffer.advantages).T)  # (N, H)
         weights = imagined.weights  # (N, H)
         score = (imagined.actions - imagined.locations) / imagined.stds.pow(2)  # d log N(a; loc, std) / d loc
         pulls.append(((weights * advantages)[..., None] * score).sum((0, 1)) / weights.sum())

@@ -711,12 +711,7 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         def weighted_mean(x: th.Tensor) -> th.Tensor:
             return (weights * x).sum() / total_weight
 
-        advantages = data.advantages
-        if self.advantage_scale == "minibatch" and len(advantages) > 1:
-            advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-        elif self.advantage_scale == "percentile":
-            low, high = self._return_percentiles
-            advantages = advantages / max(1.0, high - low)
+        advantages = self._scaled_advantages(data.advantages)
         ratio = th.exp(log_prob - data.old_log_prob)
         surrogate = th.min(advantages * ratio, advantages * th.clamp(ratio, 1 - clip_range, 1 + clip_range))
         policy_loss = -weighted_mean(surrogate)
@@ -740,6 +735,16 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
             ).tolist()
         names = ("policy_gradient_loss", "value_loss", "entropy_loss", "clip_fraction", "approx_kl")
         return loss, dict(zip(names, stats, strict=True))
+
+    def _scaled_advantages(self, advantages: th.Tensor) -> th.Tensor:
+        """The advantages as the PPO term sees them (``advantage_scale``): per-minibatch normalised, divided by
+        ``max(1, S)``, or as they are."""
+        if self.advantage_scale == "minibatch" and len(advantages) > 1:
+            return (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+        if self.advantage_scale == "percentile":
+            low, high = self._return_percentiles
+            return advantages / max(1.0, high - low)
+        return advantages
 
     def _barrier_loss(self, features: th.Tensor) -> BarrierLoss:
         """
