@@ -61,7 +61,6 @@ import sb3_latent_safe  # noqa: E402, F401  (registers the ids)
 from sb3_latent_safe.envs.scripted import ScriptedDriver, ZeroDriver  # noqa: E402
 from sb3_latent_safe.evaluate import load_model, make_eval_env, run_driver_episode, run_episode  # noqa: E402
 from sb3_latent_safe.evaluation.metrics import EpisodeRecord, driving_score, route_completion  # noqa: E402
-from sb3_latent_safe.latent_swppo.presets import QUICK_LANEKEEP  # noqa: E402
 
 ENV_ID = "SafeBEV-LaneKeep-v0"
 BEV_SIZE = 32
@@ -70,9 +69,36 @@ ALGO = "latent_swppo"
 COLLAPSE_FRACTION = 0.8
 COLLAPSE_WINDOW = 1000
 
-#: the quick LaneKeep preset (the learning test's and the main job's settings) at the schedule the ablation started
-#: from: minibatches of 960 imagined states at learning rate 1e-4; every row overrides the schedule it names
-BASE: dict[str, Any] = QUICK_LANEKEEP.kwargs(batch_size=960, learning_rate=1e-4)
+#: the configuration every row starts from: the quick LaneKeep preset as it was when the ablation began (before
+#: the preset took the ablation's chosen row), at the schedule the ablation started from, minibatches of 960
+#: imagined states at learning rate 1e-4. Written out rather than read from the preset, so that a row's name keeps
+#: meaning the same configuration when the preset moves on; every row overrides the schedule it names.
+BASE: dict[str, Any] = dict(
+    n_steps=100,
+    collect_interval=40,
+    sequence_batch_size=16,
+    chunk_length=16,
+    imagination_horizon=15,
+    batch_size=960,
+    n_epochs=1,
+    learning_rate=1e-4,
+    ent_coef=0.0,
+    seed_steps=1000,
+    seed_episodes=0,
+    buffer_size=20_000,
+    world_model_kwargs=dict(
+        encoder_channels=(16, 32, 64),
+        kernel_size=3,
+        belief_size=64,
+        state_size=16,
+        rssm_hidden_size=64,
+        head_hidden_size=64,
+        head_layers=2,
+        learning_rate=1e-3,
+    ),
+    policy_kwargs=dict(net_arch=[64, 64]),
+    barrier_kwargs=dict(net_arch=[64, 64]),
+)
 #: imagined steps per update, B * L * H: one minibatch of this size is one actor step per imagination
 IMAGINED = 16 * 16 * 15
 
