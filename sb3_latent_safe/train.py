@@ -48,7 +48,7 @@ def build_model(algo: str, env_id: str, seed: int, n_envs: int, run: str):
         from sb3_latent_safe import LatentSWPPO
 
         th.manual_seed(seed)  # as the learning test does, so that the main job's figures are the test's
-        env = make_cost_vec_env(env_id, n_envs=1, seed=seed, monitor_dir=run, env_kwargs=QUICK_LANEKEEP.env_kwargs())
+        env = make_cost_vec_env(env_id, n_envs=1, seed=seed, monitor_dir=run, env_kwargs=QUICK_LANEKEEP.train_env_kwargs())
         return LatentSWPPO("BEVPolicy", env, seed=seed, verbose=1, tensorboard_log=run, **QUICK_LANEKEEP.kwargs())
     n_envs = n_envs if algo == "ppo" else 1
     env = VecFrameStack(make_cost_vec_env(env_id, n_envs=n_envs, seed=seed, monitor_dir=run), n_stack=4)
@@ -62,7 +62,7 @@ def build_model(algo: str, env_id: str, seed: int, n_envs: int, run: str):
 
 
 def env_kwargs_of(algo: str) -> dict:
-    """``gym.make`` keyword arguments of the env the algorithm is trained and evaluated on."""
+    """``gym.make`` keyword arguments of the env the algorithm is evaluated on (the preset's for latent_swppo)."""
     return QUICK_LANEKEEP.env_kwargs() if algo == "latent_swppo" else {}
 
 

@@ -680,7 +680,8 @@ def test_learns_lanekeep_close_to_the_scripted_driver(seed):
     from sb3_latent_safe.train import evaluate_against_drivers  # the README main job's evaluation
 
     th.manual_seed(seed)
-    model = LatentSWPPO("BEVPolicy", lanekeep(seed=seed), seed=seed, **QUICK_LANEKEEP.kwargs(device="cpu"))
+    env = lanekeep(seed=seed, config=QUICK_LANEKEEP.train_env_kwargs()["config"])
+    model = LatentSWPPO("BEVPolicy", env, seed=seed, **QUICK_LANEKEEP.kwargs(device="cpu"))
     model.learn(LEARN_STEPS)
     records = evaluate_against_drivers(model, "latent_swppo", QUICK_LANEKEEP.env_id, EVAL_SEEDS)
     agent, scripted = records["latent_swppo"], records["scripted"]

@@ -26,6 +26,20 @@ def test_every_call_gives_fresh_dicts():
     assert PRESETS["quick-lanekeep"] is QUICK_LANEKEEP
 
 
+def test_training_only_keys_reach_the_training_env_and_not_the_evaluation():
+    from sb3_latent_safe.latent_swppo.presets import Preset
+
+    preset = Preset("SafeBEV-LaneKeep-v0", {"bev_size": 32}, 10, train_env_config={"start_speed_range": [0.6, 1.2]})
+    assert preset.env_kwargs() == {"config": {"bev_size": 32}}
+    train = preset.train_env_kwargs()
+    assert train == {"config": {"bev_size": 32, "start_speed_range": [0.6, 1.2]}}
+    train["config"]["start_speed_range"][0] = 9.0  # a fresh copy every call
+    assert preset.train_env_kwargs()["config"]["start_speed_range"] == [0.6, 1.2]
+    env = gym.make(preset.env_id, **preset.train_env_kwargs())
+    assert tuple(env.unwrapped.config["start_speed_range"]) == (0.6, 1.2)
+    env.close()
+
+
 def test_quick_lanekeep_is_the_ablation_row_the_defaults_came_from(monkeypatch):
     monkeypatch.syspath_prepend(BENCHMARKS)
     monkeypatch.setattr(sys, "argv", ["ablation.py"])

@@ -27,11 +27,15 @@ class Preset:
     """An env, its config, a training budget and the LatentSWPPO keyword arguments that go with them."""
 
     env_id: str
+    #: the env config of training *and* evaluation (frame size, observation channels)
     env_config: dict[str, Any]
     total_timesteps: int
     algo_kwargs: dict[str, Any] = field(default_factory=dict)
     #: reset seeds of the deterministic evaluation that the learning test's bars are measured on
     eval_seeds: tuple[int, ...] = (0, 1, 2)
+    #: env config keys of the training env only, on top of :attr:`env_config` (a training reward, exploring
+    #: starts): the evaluation runs on the scenario's own reward and start, so its figures compare across presets
+    train_env_config: dict[str, Any] = field(default_factory=dict)
 
     def kwargs(self, **overrides: Any) -> dict[str, Any]:
         """
@@ -41,8 +45,12 @@ class Preset:
         return {**copy.deepcopy(self.algo_kwargs), **overrides}
 
     def env_kwargs(self) -> dict[str, Any]:
-        """``gym.make`` keyword arguments: a fresh copy of the env config."""
-        return {"config": dict(self.env_config)}
+        """``gym.make`` keyword arguments of the evaluation env: a fresh copy of :attr:`env_config`."""
+        return {"config": copy.deepcopy(self.env_config)}
+
+    def train_env_kwargs(self) -> dict[str, Any]:
+        """``gym.make`` keyword arguments of the training env: :attr:`env_config` with :attr:`train_env_config`."""
+        return {"config": copy.deepcopy({**self.env_config, **self.train_env_config})}
 
 
 QUICK_LANEKEEP = Preset(
