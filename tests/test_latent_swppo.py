@@ -645,32 +645,15 @@ def test_tensorboard_run_is_named_after_the_algorithm(monkeypatch, algo):
 
 # ----- learning ----------------------------------------------------------------------------------------------------
 
-#: the LaneKeep learning test runs the quick LaneKeep preset (sb3_latent_safe/latent_swppo/presets.py: 32 px frames, a
-#: world model and an actor small enough for a CPU, row s0.4_lr3e-5 of benchmarks/results/ablation/ablation.md), as
-#: the README's main job does (``python -m sb3_latent_safe.train --algo latent_swppo``)
+#: the LaneKeep learning test runs the quick LaneKeep preset (sb3_latent_safe/latent_swppo/presets.py: 32 px frames with
+#: the speed channel, a world model and an actor small enough for a CPU, exploring start speeds in training; row
+#: s0.4_lr1e-4_minibatch_disc_spd_wm3_vstart of benchmarks/results/ablation_runoff/ablation.md, whose seeds 0-2 pass
+#: these bars through benchmarks/learning_curves.py), as the README's main job does
+#: (``python -m sb3_latent_safe.train --algo latent_swppo``)
 LEARN_STEPS = QUICK_LANEKEEP.total_timesteps
 EVAL_SEEDS = QUICK_LANEKEEP.eval_seeds
-#: training seeds of the learning test; LATENT_SWPPO_LEARN_SEED, when set, replaces them with that one.
-#: Known misses, measured on LaneKeep's road with its run-off (benchmarks/results/ablation_runoff, row s0.4_lr3e-5,
-#: the test's configuration and code path: seed 2 gives the test's own figures, return 37.3): no seed passes yet.
-#: Not strict: a seed that passes shows as XPASS. Before the run-off seeds 0 and 1 passed and seed 2 missed one route
-#: at the road's end (docs/latent_swppo.md, "LaneKeep's road now runs on past the route").
-_KNOWN_MISSES = {
-    0: "brakes to a crawl: stalls on 2 of 3 episodes, DS 46.8 / 55.0 / 65.9",
-    1: "legal but slow: one episode ends at the time limit (DS 96.7), the others take 189 and 174 steps",
-    2: "stops: stalled, off_route, stalled; DS 15.0 / 12.0 / 20.9, return 37.3 (zero-action driver 36.1)",
-}
-LEARN_SEEDS = (
-    [int(os.environ["LATENT_SWPPO_LEARN_SEED"])]
-    if "LATENT_SWPPO_LEARN_SEED" in os.environ
-    else [
-        # raises=AssertionError: only a missed bar is the known miss; a crash still fails
-        pytest.param(
-            seed, marks=pytest.mark.xfail(raises=AssertionError, strict=False, reason=f"known miss, seed {seed}: {why}")
-        )
-        for seed, why in _KNOWN_MISSES.items()
-    ]
-)
+#: training seeds of the learning test; LATENT_SWPPO_LEARN_SEED, when set, replaces them with that one
+LEARN_SEEDS = [int(os.environ["LATENT_SWPPO_LEARN_SEED"])] if "LATENT_SWPPO_LEARN_SEED" in os.environ else [0, 1, 2]
 
 
 @pytest.mark.slow

@@ -21,8 +21,8 @@ def test_every_call_gives_fresh_dicts():
     QUICK_LANEKEEP.env_kwargs()["config"]["bev_size"] = 64
     second = QUICK_LANEKEEP.kwargs(learning_rate=1.0)
     assert "action_dist" not in second["policy_kwargs"] and second["world_model_kwargs"]["belief_size"] == 64
-    assert second["learning_rate"] == 1.0 and QUICK_LANEKEEP.kwargs()["learning_rate"] == 3e-5
-    assert QUICK_LANEKEEP.env_kwargs() == {"config": {"bev_size": 32}}
+    assert second["learning_rate"] == 1.0 and QUICK_LANEKEEP.kwargs()["learning_rate"] == 1e-4
+    assert QUICK_LANEKEEP.env_kwargs() == {"config": {"bev_size": 32, "bev_speed_channel": True}}
     assert PRESETS["quick-lanekeep"] is QUICK_LANEKEEP
 
 
@@ -40,13 +40,19 @@ def test_training_only_keys_reach_the_training_env_and_not_the_evaluation():
     env.close()
 
 
-def test_quick_lanekeep_is_the_ablation_row_the_defaults_came_from(monkeypatch):
+def test_quick_lanekeep_is_the_ablation_row_it_came_from(monkeypatch):
     monkeypatch.syspath_prepend(BENCHMARKS)
     monkeypatch.setattr(sys, "argv", ["ablation.py"])
     ablation = pytest.importorskip("ablation")
-    row = {**ablation.BASE, **ablation.row_overrides("s0.4_lr3e-5")}
+    name = "s0.4_lr1e-4_minibatch_disc_spd_wm3_vstart"
+    row = {**ablation.BASE, **ablation.row_overrides(name)}
     # the row spells one minibatch of all imagined states as its size, the preset as None (the whole batch)
     assert row.pop("batch_size") == ablation.IMAGINED == 16 * 16 * 15
+    # the env: the row's observation keys in training and evaluation, the rest in training only
+    observation = ablation.row_observation_config(name)
+    assert QUICK_LANEKEEP.env_config == {"bev_size": ablation.BEV_SIZE, **observation}
+    training = ablation.row_env_config(name)
+    assert QUICK_LANEKEEP.train_env_config == {k: v for k, v in training.items() if k not in observation}
     env = gym.make(QUICK_LANEKEEP.env_id, **QUICK_LANEKEEP.env_kwargs())
     from_row = LatentSWPPO("BEVPolicy", env, device="cpu", **row)
     from_preset = LatentSWPPO("BEVPolicy", env, device="cpu", **QUICK_LANEKEEP.kwargs())

@@ -2,15 +2,19 @@
 Named LatentSWPPO settings shared by the main job, the learning test and the ablation, so that the three run the
 same configuration and a change lands in all of them at once.
 
-``QUICK_LANEKEEP`` is the LaneKeep learning test's configuration (5000 env steps on 32 px frames, a small world
-model, the ablation's chosen update schedule: one minibatch of fresh imagination per world-model update at
-learning rate 3e-5; ``benchmarks/results/ablation/ablation.md``, row ``s0.4_lr3e-5``). The action distribution,
-advantage scale and slow critic are LatentSWPPO's defaults, which the same ablation chose.
+``QUICK_LANEKEEP`` is the LaneKeep learning test's configuration: 5000 env steps on 32 px frames with the speed
+channel, a small world model, and the LaneKeep ablation's row ``s0.4_lr1e-4_minibatch_disc_spd_wm3_vstart``
+(``benchmarks/results/ablation_runoff/ablation.md``): one minibatch of fresh imagination per actor update at
+learning rate 1e-4, per-minibatch advantages, three world-model updates per actor update, and training episodes
+that start at a speed drawn from 0.3-1.3 x the limit on a reward whose completion term is discounted at gamma (the
+evaluation runs from the fixed start on the default reward). The action distribution and slow critic are
+LatentSWPPO's defaults (``benchmarks/results/ablation/ablation.md``).
 
 ``TRAINMIX_BENCHMARK`` is the configuration of the TrainMix learning curves (``benchmarks/learning_curves.py``'s
 default ``--latent-kwargs``, for LatentSWPPO and LatentPPO alike; results in
 ``benchmarks/results/learning_curves_30k_cpw1/`` for the latent agents): 64 px frames, a four-layer encoder and the
-same update schedule. Its cost head is unweighted (``cost_pos_weight`` 1): at 10 the agents crawled or braked to a
+ablation's first chosen schedule (row ``s0.4_lr3e-5``: one minibatch of fresh imagination per world-model update at
+learning rate 3e-5), on the scenarios' own reward and starts. Its cost head is unweighted (``cost_pos_weight`` 1): at 10 the agents crawled or braked to a
 stop, on LaneKeep (3 of 4 seeds) and on TrainMix (seed 0, final return 20.8 against 52.4 at 1;
 docs/latent_swppo.md, "Safety on LaneKeep").
 """
@@ -55,17 +59,21 @@ class Preset:
 
 QUICK_LANEKEEP = Preset(
     env_id="SafeBEV-LaneKeep-v0",
-    env_config={"bev_size": 32},
+    # the ego's speed over the limit as one more BEV channel, in training and evaluation (env key bev_speed_channel)
+    env_config={"bev_size": 32, "bev_speed_channel": True},
     total_timesteps=5000,
     algo_kwargs=dict(
         n_steps=100,
-        collect_interval=40,
+        # three world-model updates per actor update: the prior keeps up with the policy (row part _wm3)
+        collect_interval=120,
+        policy_update_interval=3,
         sequence_batch_size=16,
         chunk_length=16,
         imagination_horizon=15,
         batch_size=None,  # the whole imagined batch (16 x 16 x 15 = 3840 states) as one minibatch
         n_epochs=1,
-        learning_rate=3e-5,
+        learning_rate=1e-4,
+        advantage_scale="minibatch",
         ent_coef=0.0,
         seed_steps=1000,
         seed_episodes=0,
@@ -83,6 +91,10 @@ QUICK_LANEKEEP = Preset(
         policy_kwargs=dict(net_arch=[64, 64]),
         barrier_kwargs=dict(net_arch=[64, 64]),
     ),
+    # training only: the completion term discounted at gamma (row part _disc) and exploring start speeds, 0.3-1.3 x
+    # the limit (_vstart), which give the actor a throttle that depends on the speed; evaluated from the fixed start
+    # on the scenario's own reward
+    train_env_config={"reward_completion_discount": 0.99, "start_speed_range": [0.3, 1.3]},
 )
 
 TRAINMIX_BENCHMARK = Preset(
