@@ -402,8 +402,9 @@ def report(args: Args) -> None:
     lines = [
         f"# LatentSWPPO ablation on {ENV_ID} ({args.bev_size} px frames)",
         "",
-        f"Made by `python benchmarks/ablation.py` (commands per row below). Base: the slow LaneKeep learning test's "
-        f"settings, {args.total_env_steps} env steps per run; evaluation: the final model, deterministic, reset seeds "
+        f"Made by `python benchmarks/ablation.py` (commands per row below). Base: the LaneKeep learning test's settings "
+        f"as the ablation began (`BASE` in benchmarks/ablation.py), {args.total_env_steps} env steps per run; "
+        "evaluation: the final model, deterministic, reset seeds "
         f"{args.eval_seeds}. Reference drivers on the same seeds: "
         + ", ".join(f"{name} return {r:.1f}, DS {ds:.1f}, EpCost {c:.1f}" for name, (r, ds, c) in ref.items())
         + ". Cells list the training seeds in order (seed 0 / 1 / 2). Collapsed: final training return < "
