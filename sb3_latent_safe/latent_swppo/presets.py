@@ -14,9 +14,9 @@ LatentSWPPO's defaults (``benchmarks/results/ablation/ablation.md``).
 default ``--latent-kwargs``, for LatentSWPPO and LatentPPO alike; results in
 ``benchmarks/results/learning_curves_30k_cpw1/`` for the latent agents): 64 px frames, a four-layer encoder and the
 ablation's first chosen schedule (row ``s0.4_lr3e-5``: one minibatch of fresh imagination per world-model update at
-learning rate 3e-5), on the scenarios' own reward and starts. Its cost head is unweighted (``cost_pos_weight`` 1): at 10 the agents crawled or braked to a
-stop, on LaneKeep (3 of 4 seeds) and on TrainMix (seed 0, final return 20.8 against 52.4 at 1;
-docs/latent_swppo.md, "Safety on LaneKeep").
+learning rate 3e-5), on the scenarios' own reward and starts. Its cost head is unweighted (``cost_pos_weight`` 1):
+at 10 the agents crawled or braked to a stop, on LaneKeep (3 of 4 seeds) and on TrainMix (seed 0, final return 20.8
+against 52.4 at 1; docs/latent_swppo.md, "Safety on LaneKeep").
 """
 
 from __future__ import annotations
