@@ -1,6 +1,7 @@
 """
-Named LatentSWPPO settings shared by the main job, the learning test and the ablation, so that the three run the
-same configuration and a change lands in all of them at once.
+Named LatentSWPPO settings shared by the main job and the learning test, so that both run the same configuration
+and a change lands in both at once (the ablation's rows start from their own written-out copy, ``BASE`` in
+``benchmarks/ablation.py``, so that a row keeps its configuration when a preset moves on).
 
 ``QUICK_LANEKEEP`` is the LaneKeep learning test's configuration: 5000 env steps on 32 px frames with the speed
 channel, a small world model, and the LaneKeep ablation's row ``s0.4_lr1e-4_minibatch_disc_spd_wm3_vstart``
