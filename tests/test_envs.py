@@ -260,6 +260,25 @@ def test_route_end_marker_widens_the_route_at_its_end_only():
             gym.make("SafeBEV-LaneKeep-v0", config={"bev_route_end_marker": bad})
 
 
+@pytest.mark.parametrize("lateral, expected", [(0.5, "route_completed"), (3.0, "off_route")])
+def test_a_fast_arrival_past_the_last_lane_is_judged_at_the_finish(lateral, expected):
+    # At 40 m/s one step is 8 m: from just before the finish the ego lands past the last lane's extent (+5 m margin),
+    # where no lane counted and a route driven well ended as off_route on its arrival step.
+    env = gym.make("SafeBEV-LaneKeep-v0")
+    env.reset(seed=1)
+    u = env.unwrapped
+    _clear_traffic(env)
+    last = u.route.pieces[-1]
+    assert last.s_end == pytest.approx(last.lane.length)  # the finish is the lane's end: the case that failed
+    _place_ego(env, u.route.lane_index(last.lane), last.s_end - 1.5, lateral=lateral, speed=40.0)
+    _, _, terminated, _, info = env.step(np.array([1.0, 0.0]))
+    s, _ = last.lane.local_coordinates(u.vehicle.position)
+    assert s > last.lane.length + u.route.LANE_END_MARGIN  # it did land beyond every lane's extent
+    assert terminated and info["termination_reason"] == expected
+    if expected == "route_completed":
+        assert info["infractions"]["route_deviation"] == 0 and info["infractions"]["off_road"] == 0
+
+
 def test_careful_scripted_route_costs_nothing():
     env = gym.make("SafeBEV-LaneKeep-v0")
     result = run_episode(env, ScriptedDriver(env), seed=3)

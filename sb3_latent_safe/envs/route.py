@@ -90,6 +90,11 @@ class Route:
             # would make driving straight on past an exit look like staying on the route.
             if abs(lane_lat) < best_lat and -self.LANE_END_MARGIN <= lane_s <= lane.length + self.LANE_END_MARGIN:
                 best_lane, best_s, best_lat = lane, lane_s, abs(lane_lat)
+        if not np.isfinite(best_lat) and k == len(self.pieces) - 1 and s >= piece.s_end:
+            # Past the route's end: the finish is crossed, and a fast ego (8 m per step at 40 m/s) can land beyond
+            # the last lane's extent in that step. Judge it on the last lane itself, whose coordinates run on.
+            lane_s, lane_lat = piece.lane.local_coordinates(position)
+            best_lane, best_s, best_lat = piece.lane, lane_s, abs(lane_lat)
         lane_heading = best_lane.heading_at(best_s)
         direction = np.array([np.cos(lane_heading), np.sin(lane_heading)])
         return RouteState(
