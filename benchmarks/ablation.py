@@ -122,14 +122,15 @@ def _unit_interval(row: str, part: str, text: str) -> float:
 def row_overrides(row: str) -> dict[str, Any]:
     """
     The overrides of :data:`BASE` that a row name spells:
-    ``<schedule>_<lr>[_<dist>][_<scale>][_b<coef>][_alpha<a>][_noslow][_disc][_spd][_time][_vstart[<low>-<high>]][_end<m>][_cpw<weight>][_cal][_wm<k>][_symlog][_maxstd<s>][_dyn<c>]``,
+    ``<schedule>_<lr>[_<dist>][_<scale>][_b<coef>][_alpha<a>][_noslow][_disc][_spd][_time][_vstart[<low>-<high>]][_end<m>][_cpw<weight>][_cal][_wm<k>][_symlog][_maxstd<s>][_dyn<c>][_lag<limit>]``,
     e.g.
     ``s0.4_lr3e-5``, ``s0.4_lr3e-5_beta_minibatch``, ``s0.4_lr3e-5_b0.1``, ``s0.4_lr3e-5_disc_cpw10`` (``cpw``: the cost
     head's ``cost_pos_weight``; ``wm<k>``: k times the world-model updates per env step, ``collect_interval`` and
     ``policy_update_interval`` both multiplied by k, so the actor's steps per env step stay the schedule's; ``alpha<a>``:
     the barrier's class-K slope, in (0, 1]; ``symlog``: the world model's reward head regresses ``symlog(r)``;
     ``maxstd<s>``: the bounded normal's std cap, BEVPolicy's ``max_std``; ``dyn<c>``: the weight of the imagined return
-    differentiated through the world model, LatentSWPPO's ``dynamics_coef``).
+    differentiated through the world model, LatentSWPPO's ``dynamics_coef``; ``lag<limit>``: a Lagrange multiplier on the
+    imagined cost, LatentSWPPO's ``cost_rate_limit``, the real cost per step allowed, at the default ``lagrangian_lr``).
     """
     parts = row.split("_")
     if len(parts) < 2 or parts[0] not in SCHEDULES or parts[1] not in LEARNING_RATES:
@@ -162,6 +163,8 @@ def row_overrides(row: str) -> dict[str, Any]:
             overrides["world_model_kwargs"] = {**world_model, "reward_transform": "symlog"}
         elif part.startswith("dyn"):  # the dynamics gradient's weight (LatentSWPPO dynamics_coef), e.g. dyn1
             overrides["dynamics_coef"] = float(part[3:])
+        elif part.startswith("lag"):  # the Lagrangian's cost rate limit (LatentSWPPO cost_rate_limit), e.g. lag0.02
+            overrides["cost_rate_limit"] = float(part[3:])
         elif part.startswith("maxstd"):  # the bounded normal's std cap (BEVPolicy max_std), e.g. maxstd0.5
             overrides["policy_kwargs"] = {**overrides.get("policy_kwargs", BASE["policy_kwargs"]), "max_std": float(part[6:])}
         elif part.startswith("b"):

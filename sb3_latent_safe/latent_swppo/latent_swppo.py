@@ -15,7 +15,9 @@ One iteration of ``learn()`` (docs/design.md section 5):
    (``advantage_scale``), then ``n_epochs`` of PPO minibatches on ``_policy_loss`` (Eq. 10, 13, 14) +
    ``barrier_coef * _barrier_loss`` (Eq. 9, 12), and, when ``dynamics_coef > 0``, ``dynamics_coef *
    _dynamics_loss``: the negative ``dynamics_horizon``-step imagined return, differentiated through the world model
-   into each action (DreamerV1/V2's actor gradient for continuous actions; not in the paper).
+   into each action (DreamerV1/V2's actor gradient for continuous actions; not in the paper). With
+   ``cost_rate_limit`` set, the imagined rewards are ``r_hat - lambda * c_hat`` first (a Lagrangian, not in the
+   paper), ``lambda`` moved once per ``train()`` by the newest real rollout's cost rate against that limit.
 
 The actor's learning per env step is ``collect_interval / policy_update_interval * n_epochs * ceil(B * L * H /
 batch_size) / n_steps`` actor steps times the learning rate. With one epoch and one minibatch (``batch_size = B *
@@ -169,6 +171,13 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         imagined state the derivative of its imagined return with respect to its action, through the frozen world
         model (DreamerV1/V2 train continuous actors this way). Not in the paper
     :param dynamics_horizon: imagined steps of that return, bootstrapped with the critic
+    :param cost_rate_limit: the real cost per step the agent may spend (a Lagrangian constraint, not in the paper);
+        None (default): off, the paper's objective. When set, every imagined reward becomes ``r_hat - lambda *
+        P(c = 1)`` for the PPO term and its critic, and at the start of every ``train()`` the multiplier moves by
+        ``lagrangian_lr * (rate - cost_rate_limit)`` (kept >= 0), ``rate`` the mean real cost per step of the newest
+        rollout (the current policy's). The barrier's one-step condition cannot ask for a state that one step of
+        braking does not reach; this term prices every unsafe imagined step of the horizon
+    :param lagrangian_lr: the multiplier's step per unit of cost rate above the limit
     :param _init_setup_model: build the networks now (SB3's ``load`` passes False)
     """
 
@@ -234,6 +243,8 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         barrier_kwargs: dict[str, Any] | None = None,
         dynamics_coef: float = 0.0,
         dynamics_horizon: int = 5,
+        cost_rate_limit: float | None = None,
+        lagrangian_lr: float = 0.2,
         _init_setup_model: bool = True,
     ):
         # PPO.__init__ only adds checks of batch_size against n_steps * n_envs, which count real steps here, not
@@ -289,6 +300,10 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         self.slow_critic_rate = slow_critic_rate
         self.dynamics_coef = dynamics_coef
         self.dynamics_horizon = dynamics_horizon
+        self.cost_rate_limit = cost_rate_limit
+        self.lagrangian_lr = lagrangian_lr
+        #: the Lagrange multiplier on the imagined cost (0 while ``cost_rate_limit`` is None); saved with the model
+        self.lagrange_multiplier = 0.0
         if _init_setup_model:
             # A new model gets the bounded distribution and the slow critic unless told otherwise. SB3's load() passes
             # False and restores the saved policy_kwargs: a checkpoint from before these options has neither key, and
@@ -369,6 +384,15 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         _check(
             isinstance(self.dynamics_coef, (int, float)) and np.isfinite(self.dynamics_coef) and self.dynamics_coef >= 0.0,
             f"dynamics_coef must be a finite number >= 0 (0: off), got {self.dynamics_coef!r}",
+        )
+        _check(
+            self.cost_rate_limit is None
+            or (isinstance(self.cost_rate_limit, (int, float)) and 0.0 <= self.cost_rate_limit < 1.0),
+            f"cost_rate_limit must be a cost per step in [0, 1) or None (no Lagrangian), got {self.cost_rate_limit!r}",
+        )
+        _check(
+            isinstance(self.lagrangian_lr, (int, float)) and np.isfinite(self.lagrangian_lr) and self.lagrangian_lr > 0.0,
+            f"lagrangian_lr must be a finite number > 0, got {self.lagrangian_lr!r}",
         )
         _check(self.eta > 0.0, f"eta must be > 0 (the margin of Eq. 9), got {self.eta}")
         _check(0.0 < self.alpha <= 1.0, f"alpha must be in (0, 1] (the class-K slope of Eq. 7), got {self.alpha}")
@@ -628,7 +652,10 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         n_chunks, length = posterior.belief.shape[:2]
         assert (n_chunks, length) == (self.sequence_batch_size, self.chunk_length), posterior.belief.shape
         imagined = imagine(self.policy, posterior, self.imagination_horizon, slow_values=self.slow_critic_rate is not None)
-        self._store(imagined)
+        if self.lagrange_multiplier > 0.0:  # the PPO term and its critic see the priced reward; the logs the model's own
+            self._store(imagined._replace(rewards=imagined.rewards - self.lagrange_multiplier * imagined.costs))
+        else:
+            self._store(imagined)
         outcomes = discounted_outcomes(imagined, batch, self.gamma)
         weights = imagined.weights
         low, high = self.action_space.low, self.action_space.high  # type: ignore[attr-defined]
@@ -670,6 +697,24 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         old_low, old_high = self._return_percentiles
         self._return_percentiles = (old_low + rate * (float(low) - old_low), old_high + rate * (float(high) - old_high))
         return self._return_percentiles[1] - self._return_percentiles[0]
+
+    def _update_lagrange_multiplier(self) -> dict[str, float]:
+        """
+        Dual ascent on ``cost_rate_limit``: ``lambda <- max(0, lambda + lagrangian_lr * (rate - limit))``, ``rate`` the
+        mean real cost per step of the newest rollout (``n_steps`` per env, acted by the policy before this update).
+
+        :return: ``safety/lagrange_multiplier`` and ``safety/rollout_cost_rate``; empty when the Lagrangian is off
+        """
+        if self.cost_rate_limit is None:
+            return {}
+        buffer = self.replay_buffer
+        length = min(self.n_steps, int(buffer.steps_per_env.min()))
+        if length < 1:
+            return {}
+        rows = (buffer.pos[:, None] - length + np.arange(length)) % buffer.buffer_size
+        rate = float(buffer.costs[rows, np.arange(buffer.n_envs)[:, None]].mean())
+        self.lagrange_multiplier = max(0.0, self.lagrange_multiplier + self.lagrangian_lr * (rate - self.cost_rate_limit))
+        return {"safety/lagrange_multiplier": self.lagrange_multiplier, "safety/rollout_cost_rate": rate}
 
     def _on_policy_model_error(self) -> dict[str, float]:
         """
@@ -894,6 +939,8 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
             return
         logs: dict[str, list[float]] = defaultdict(list)
         for name, value in self._on_policy_model_error().items():  # before any update: the policy that acted
+            logs[name].append(value)
+        for name, value in self._update_lagrange_multiplier().items():
             logs[name].append(value)
         self.policy.set_training_mode(True)
         self._update_learning_rate([self.policy.optimizer, self.policy.barrier_optimizer])

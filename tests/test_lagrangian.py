@@ -1,0 +1,103 @@
+"""LatentSWPPO's Lagrangian on the imagined cost (``cost_rate_limit``): the multiplier's rule, the priced reward, its
+state on save/load, and the paper's objective when it is off."""
+
+import numpy as np
+import pytest
+import torch as th
+from helpers import lanekeep, tiny_latent
+
+import sb3_latent_safe  # noqa: F401  (registers the ids)
+from sb3_latent_safe import LatentPPO, LatentSWPPO
+
+TINY = tiny_latent()
+#: steps of one learn() that reaches train() once after the seed phase
+ONE_UPDATE = TINY["seed_steps"] + TINY["n_steps"]
+
+pytestmark = pytest.mark.usefixtures("one_thread_per_module")
+
+
+def _set_newest_costs(model: LatentSWPPO, costs: np.ndarray) -> None:
+    buffer = model.replay_buffer
+    rows = (buffer.pos[0] - len(costs) + np.arange(len(costs))) % buffer.buffer_size
+    buffer.costs[rows, 0] = costs
+
+
+def test_multiplier_moves_with_the_newest_rollouts_cost_rate():
+    model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, cost_rate_limit=0.1, lagrangian_lr=0.5, **TINY)
+    model.learn(ONE_UPDATE)
+    model.lagrange_multiplier = 0.0
+    n = TINY["n_steps"]
+    # older rows must not count: only the newest n_steps are the current policy's
+    model.replay_buffer.costs[:] = 1.0
+    _set_newest_costs(model, np.r_[np.ones(n // 4), np.zeros(n - n // 4)])  # a cost rate of 0.25
+    logs = model._update_lagrange_multiplier()
+    assert logs["safety/rollout_cost_rate"] == pytest.approx(0.25)
+    assert model.lagrange_multiplier == pytest.approx(0.5 * (0.25 - 0.1))
+    # below the limit it falls, and never below 0
+    _set_newest_costs(model, np.zeros(n))
+    model._update_lagrange_multiplier()
+    assert model.lagrange_multiplier == pytest.approx(0.5 * (0.25 - 0.1) - 0.5 * 0.1)
+    for _ in range(3):
+        model._update_lagrange_multiplier()
+    assert model.lagrange_multiplier == 0.0
+
+
+def test_priced_reward_reaches_the_imagination_buffer_and_only_there():
+    model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, cost_rate_limit=0.0, **TINY)
+    model.learn(ONE_UPDATE)
+    batch = model._sample_world_model_batch()
+    _, posterior = model._train_world_model(batch)
+    buffer = model.imagination_buffer
+
+    def imagine_with(multiplier: float):
+        model.lagrange_multiplier = multiplier
+        model._return_percentiles = (0.0, 0.0)
+        th.manual_seed(3)
+        logs = model._imagine(posterior, batch)
+        return logs, buffer.rewards.copy(), buffer.costs.copy(), buffer.advantages.copy()
+
+    logs_plain, rewards_plain, costs_plain, advantages_plain = imagine_with(0.0)
+    logs_priced, rewards_priced, costs_priced, advantages_priced = imagine_with(2.0)
+    np.testing.assert_array_equal(costs_priced, costs_plain)
+    assert costs_plain.max() > 0.0  # the cost head's probabilities are never exactly 0: the price is visible
+    np.testing.assert_allclose(rewards_priced, rewards_plain - 2.0 * costs_plain, rtol=0, atol=1e-6)
+    assert not np.allclose(advantages_priced, advantages_plain)
+    # the logs compare the world model's own return with the real one, unpriced
+    assert logs_priced["train/imagined_return"] == pytest.approx(logs_plain["train/imagined_return"])
+
+
+def test_without_a_limit_the_multiplier_stays_off_and_unlogged():
+    model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **TINY)
+    model.replay_buffer.costs[:] = 1.0  # even at a cost on every step
+    model.learn(ONE_UPDATE)
+    assert model.cost_rate_limit is None and model.lagrange_multiplier == 0.0
+    assert "safety/lagrange_multiplier" not in model.train_diagnostics
+    limited = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, cost_rate_limit=0.0, **TINY)
+    limited.learn(ONE_UPDATE)
+    assert limited.train_diagnostics["safety/lagrange_multiplier"] == limited.lagrange_multiplier
+
+
+@pytest.mark.parametrize("algo", [LatentSWPPO, LatentPPO])
+def test_multiplier_survives_save_and_load(tmp_path, algo):
+    model = algo("BEVPolicy", lanekeep(), seed=0, cost_rate_limit=0.05, lagrangian_lr=0.3, **TINY)
+    model.learn(ONE_UPDATE)
+    model.lagrange_multiplier = 1.2345678901234567
+    model.save(tmp_path / "model.zip")
+    loaded = algo.load(tmp_path / "model.zip", device="cpu")
+    assert loaded.lagrange_multiplier == model.lagrange_multiplier
+    assert (loaded.cost_rate_limit, loaded.lagrangian_lr) == (0.05, 0.3)
+
+
+@pytest.mark.parametrize(
+    "name, value",
+    [
+        ("cost_rate_limit", -0.1),
+        ("cost_rate_limit", 1.0),
+        ("cost_rate_limit", "low"),
+        ("lagrangian_lr", 0.0),
+        ("lagrangian_lr", float("nan")),
+    ],
+)
+def test_bad_lagrangian_arguments_name_the_argument(name, value):
+    with pytest.raises(ValueError, match=name):
+        LatentSWPPO("BEVPolicy", lanekeep(), **{**TINY, name: value})
