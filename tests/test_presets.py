@@ -44,7 +44,7 @@ def test_quick_lanekeep_is_the_ablation_row_it_came_from(monkeypatch):
     monkeypatch.syspath_prepend(BENCHMARKS)
     monkeypatch.setattr(sys, "argv", ["ablation.py"])
     ablation = pytest.importorskip("ablation")
-    name = "s0.4_lr1e-4_minibatch_disc_spd_wm3_vstart"
+    name = "s0.4_lr1e-4_minibatch_disc_spd_wm3_vstart_lag0.02"
     row = {**ablation.BASE, **ablation.row_overrides(name)}
     # the row spells one minibatch of all imagined states as its size, the preset as None (the whole batch)
     assert row.pop("batch_size") == ablation.IMAGINED == 16 * 16 * 15

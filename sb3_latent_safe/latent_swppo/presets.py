@@ -4,11 +4,12 @@ and a change lands in both at once (the ablation's rows start from their own wri
 ``benchmarks/ablation.py``, so that a row keeps its configuration when a preset moves on).
 
 ``QUICK_LANEKEEP`` is the LaneKeep learning test's configuration: 5000 env steps on 32 px frames with the speed
-channel, a small world model, and the LaneKeep ablation's row ``s0.4_lr1e-4_minibatch_disc_spd_wm3_vstart``
-(``benchmarks/results/ablation_runoff/ablation.md``): one minibatch of fresh imagination per actor update at
-learning rate 1e-4, per-minibatch advantages, three world-model updates per actor update, and training episodes
+channel, a small world model, and the LaneKeep ablation's row ``s0.4_lr1e-4_minibatch_disc_spd_wm3_vstart_lag0.02``
+(``benchmarks/results/ablation_arrival/ablation.md``): one minibatch of fresh imagination per actor update at
+learning rate 1e-4, per-minibatch advantages, three world-model updates per actor update, training episodes
 that start at a speed drawn from 0.3-1.3 x the limit on a reward whose completion term is discounted at gamma (the
-evaluation runs from the fixed start on the default reward). The action distribution and slow critic are
+evaluation runs from the fixed start on the default reward), and a Lagrange multiplier that prices the imagined
+cost once the real cost rate exceeds 0.02 per step (without it two seeds of five held full throttle past the limit). The action distribution and slow critic are
 LatentSWPPO's defaults (``benchmarks/results/ablation/ablation.md``).
 
 ``TRAINMIX_BENCHMARK`` is the configuration of the TrainMix learning curves (``benchmarks/learning_curves.py``'s
@@ -91,6 +92,8 @@ QUICK_LANEKEEP = Preset(
         ),
         policy_kwargs=dict(net_arch=[64, 64]),
         barrier_kwargs=dict(net_arch=[64, 64]),
+        # the Lagrangian on the imagined cost (row part _lag0.02): the barrier alone let seeds 1 and 2 speed
+        cost_rate_limit=0.02,
     ),
     # training only: the completion term discounted at gamma (row part _disc) and exploring start speeds, 0.3-1.3 x
     # the limit (_vstart), which give the actor a throttle that depends on the speed; evaluated from the fixed start
