@@ -9,8 +9,8 @@ channel, a small world model, and the LaneKeep ablation's row ``s0.4_lr1e-4_mini
 learning rate 1e-4, per-minibatch advantages, three world-model updates per actor update, training episodes
 that start at a speed drawn from 0.3-1.3 x the limit on a reward whose completion term is discounted at gamma (the
 evaluation runs from the fixed start on the default reward), and a Lagrange multiplier that prices the imagined
-cost once the real cost rate exceeds 0.02 per step (without it two seeds of five held full throttle past the limit). The action distribution and slow critic are
-LatentSWPPO's defaults (``benchmarks/results/ablation/ablation.md``).
+cost once the real cost rate exceeds 0.02 per step (without it two seeds of five held full throttle past the
+limit). The action distribution and slow critic are LatentSWPPO's defaults (``benchmarks/results/ablation/ablation.md``).
 
 ``TRAINMIX_BENCHMARK`` is the configuration of the TrainMix learning curves (``benchmarks/learning_curves.py``'s
 default ``--latent-kwargs``, for LatentSWPPO and LatentPPO alike; results in
