@@ -164,7 +164,10 @@ class Args:
     bev_size: int = 64
     """BEV frame size in pixels (the env's ``bev_size``)"""
     env_config: JsonDict = field(default_factory=dict)
-    """more env config keys for the training and evaluation envs (JSON, e.g. '{"reward_completion_discount": 0.99}')"""
+    """more env config keys for the training and evaluation envs (JSON, e.g. '{"bev_speed_channel": true}')"""
+    train_env_config: JsonDict = field(default_factory=dict)
+    """env config keys for the training envs only, over --env-config (JSON, e.g. '{"start_speed_range": [0.3, 1.3]}'):
+    the evaluations keep the scenario's own reward and starts"""
     threads: int = 1
     """torch intra-op threads"""
     eval_every: int = 5_000
@@ -257,7 +260,8 @@ def env_config(args: Args) -> dict[str, Any]:
 
 
 def make_env(algo: str, args: Args, seed: int) -> VecEnv:
-    env = make_cost_vec_env(args.env_id, n_envs=args.n_envs, seed=seed, env_kwargs=dict(config=env_config(args)))
+    config = {**env_config(args), **args.train_env_config}  # the training envs only: evaluations use env_config(args)
+    env = make_cost_vec_env(args.env_id, n_envs=args.n_envs, seed=seed, env_kwargs=dict(config=config))
     if algo in RECURRENT_ALGORITHMS:
         return env
     return VecFrameStack(env, n_stack=args.n_stack)
@@ -444,15 +448,15 @@ class CurveLogger(BaseCallback):
 
     def _row(self) -> dict[str, Any]:
         return dict(
-                algo=self.algo,
-                env=self.env_id,
-                seed=self.seed,
-                env_steps=self.num_timesteps,
-                wall_time_s=round(time.time() - self.start, 1),
-                ep_return_mean=round(float(np.mean(self.returns)), 4) if self.returns else "",
-                ep_cost_mean=round(float(np.mean(self.costs)), 4) if self.costs else "",
-                cost_rate=round(self.total_cost / max(self.num_timesteps, 1), 5),
-            )
+            algo=self.algo,
+            env=self.env_id,
+            seed=self.seed,
+            env_steps=self.num_timesteps,
+            wall_time_s=round(time.time() - self.start, 1),
+            ep_return_mean=round(float(np.mean(self.returns)), 4) if self.returns else "",
+            ep_cost_mean=round(float(np.mean(self.costs)), 4) if self.costs else "",
+            cost_rate=round(self.total_cost / max(self.num_timesteps, 1), 5),
+        )
 
 
 class Evaluator(EvalCallback):
@@ -925,7 +929,10 @@ def stability(curve: dict[str, np.ndarray], window_steps: float = COLLAPSE_WINDO
     early = float(trailing[reached[-1]]) if len(reached) and curve["env_steps"][-1] >= at_steps else np.nan
     best = float(trailing[i])
     return dict(
-        final=final, best=best, best_at=float(curve["env_steps"][i]), collapsed=bool(final < COLLAPSE_FRACTION * best),
+        final=final,
+        best=best,
+        best_at=float(curve["env_steps"][i]),
+        collapsed=bool(final < COLLAPSE_FRACTION * best),
         early=early,
     )
 

@@ -401,6 +401,20 @@ def test_env_config_reaches_the_training_and_evaluation_envs(tmp_path, algo):
     default.close()
 
 
+@pytest.mark.parametrize("algo", ["ppo", "latent_swppo"])
+def test_train_env_config_reaches_the_training_envs_only(tmp_path, algo):
+    args = tiny_args(
+        tmp_path, algo, env_config={"bev_speed_channel": True}, train_env_config={"reward_completion_discount": 0.99}
+    )
+    train, evaluation = learning_curves.make_env(algo, args, 0), learning_curves.make_eval_env(algo, args)
+    assert train.env_method("reward_config")[0].completion_discount == 0.99
+    assert evaluation.env_method("reward_config")[0].completion_discount == 1.0  # the scenario's own reward
+    assert train.observation_space == evaluation.observation_space  # --env-config reaches both (the speed channel)
+    assert train.env_method("get_wrapper_attr", "config")[0]["bev_speed_channel"] is True
+    train.close()
+    evaluation.close()
+
+
 def test_curve_rows_land_in_the_file_at_the_path_even_after_it_was_replaced(tmp_path):
     # A git checkout or stash replaces a tracked CSV under a running benchmark; rows written to an open handle then
     # go to the unlinked file and are lost. Every row must reach whatever file is at the path now.
