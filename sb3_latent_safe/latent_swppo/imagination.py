@@ -170,6 +170,13 @@ def discounted_outcomes(imagined: Imagined, batch: SequenceBatch, gamma: float) 
     return means
 
 
+def newest_rows(buffer: SequenceReplayBuffer, length: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices ``(rows, cols)`` of the newest ``length`` rows of every env, oldest first: ``array[rows, cols]`` is
+    ``(n_envs, length)``."""
+    rows = (buffer.pos[:, None] - length + np.arange(length)) % buffer.buffer_size
+    return rows, np.arange(buffer.n_envs)[:, None]
+
+
 def newest_rollout(buffer: SequenceReplayBuffer, length: int) -> SequenceBatch | None:
     """
     The newest ``length`` rows of every env of ``buffer`` (one chunk per env, oldest row first), or None while an
@@ -177,8 +184,7 @@ def newest_rollout(buffer: SequenceReplayBuffer, length: int) -> SequenceBatch |
     """
     if length < 2 or int(buffer.steps_per_env.min()) < length:
         return None
-    rows = (buffer.pos[:, None] - length + np.arange(length)) % buffer.buffer_size  # (n_envs, L)
-    cols = np.arange(buffer.n_envs)[:, None]
+    rows, cols = newest_rows(buffer, length)
 
     def to_torch(array: np.ndarray) -> th.Tensor:
         return th.from_numpy(array).to(buffer.device)

@@ -65,6 +65,7 @@ from sb3_latent_safe.latent_swppo.imagination import (
     discounted_outcomes,
     imagine,
     newest_rollout,
+    newest_rows,
 )
 from sb3_latent_safe.latent_swppo.policies import BEVPolicy
 
@@ -711,8 +712,7 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         length = min(self.n_steps, int(buffer.steps_per_env.min()))
         if length < 1:
             return {}
-        rows = (buffer.pos[:, None] - length + np.arange(length)) % buffer.buffer_size
-        rate = float(buffer.costs[rows, np.arange(buffer.n_envs)[:, None]].mean())
+        rate = float(buffer.costs[newest_rows(buffer, length)].mean())
         self.lagrange_multiplier = max(0.0, self.lagrange_multiplier + self.lagrangian_lr * (rate - self.cost_rate_limit))
         return {"safety/lagrange_multiplier": self.lagrange_multiplier, "safety/rollout_cost_rate": rate}
 
