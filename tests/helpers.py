@@ -70,7 +70,10 @@ def tiny_cnn() -> dict[str, Any]:
 
 
 def stock_tiny_cnn() -> dict[str, Any]:
-    """``policy_kwargs`` of stock SB3's ``CnnPolicy`` (NatureCNN) with a small head."""
+    """
+    ``policy_kwargs`` of stock SB3's ``CnnPolicy`` (NatureCNN) with a small head: a fresh dict on every call, because
+    SB3's off-policy algorithms write ``use_sde`` into the dict they are given, and PPO then gets ``use_sde`` twice.
+    """
     return {"net_arch": [32], "features_extractor_kwargs": {"features_dim": 32}}
 
 

@@ -17,13 +17,12 @@ DEFAULT_SUITE_IDS = ("SafeBEV-Highway-v0", "SafeBEV-Intersection-v0", "SafeBEV-L
 ENV_IDS = [
     env_id if env_id in DEFAULT_SUITE_IDS else pytest.param(env_id, marks=pytest.mark.slow) for env_id in sorted(SCENARIOS)
 ]
-TINY_CNN = stock_tiny_cnn()
 
 
 @pytest.mark.parametrize("env_id", ENV_IDS)
 def test_stock_ppo_cnn_runs(env_id):
     env = VecFrameStack(make_cost_vec_env(env_id, n_envs=1, seed=0), n_stack=4)
-    model = PPO("CnnPolicy", env, n_steps=100, batch_size=50, n_epochs=1, policy_kwargs=TINY_CNN, seed=0)
+    model = PPO("CnnPolicy", env, n_steps=100, batch_size=50, n_epochs=1, policy_kwargs=stock_tiny_cnn(), seed=0)
     callback = EpisodeCostCallback()
     model.learn(200, callback=callback)
     assert model.num_timesteps >= 200
@@ -35,7 +34,7 @@ def test_stock_ppo_cnn_runs(env_id):
 def test_stock_sac_cnn_runs(env_id):
     env = VecFrameStack(make_cost_vec_env(env_id, n_envs=1, seed=0), n_stack=4)
     model = SAC(
-        "CnnPolicy", env, buffer_size=10_000, learning_starts=180, batch_size=16, policy_kwargs=TINY_CNN, seed=0
+        "CnnPolicy", env, buffer_size=10_000, learning_starts=180, batch_size=16, policy_kwargs=stock_tiny_cnn(), seed=0
     )
     callback = EpisodeCostCallback()
     model.learn(200, callback=callback)
@@ -62,7 +61,7 @@ def test_sac_replay_buffer_of_the_shipped_settings_fits_in_memory():
         buffer_size=conf["buffer_size"],
         optimize_memory_usage=conf["optimize_memory_usage"],
         replay_buffer_kwargs=eval(conf["replay_buffer_kwargs"]),  # the zoo evaluates this string the same way
-        policy_kwargs=TINY_CNN,
+        policy_kwargs=stock_tiny_cnn(),
     )
     buffer = model.replay_buffer
     next_obs = getattr(buffer, "next_observations", None)  # absent with optimize_memory_usage
