@@ -646,9 +646,10 @@ def test_tensorboard_run_is_named_after_the_algorithm(monkeypatch, algo):
 # ----- learning ----------------------------------------------------------------------------------------------------
 
 #: the LaneKeep learning test runs the quick LaneKeep preset (sb3_latent_safe/latent_swppo/presets.py: 32 px frames with
-#: the speed channel, a world model and an actor small enough for a CPU, exploring start speeds in training; row
-#: s0.4_lr1e-4_minibatch_disc_spd_wm3_vstart of benchmarks/results/ablation_runoff/ablation.md, whose seeds 0-2 pass
-#: these bars through benchmarks/learning_curves.py), as the README's main job does
+#: the speed channel, a world model and an actor small enough for a CPU, exploring start speeds in training, the
+#: Lagrangian on the imagined cost; row s0.4_lr1e-4_minibatch_disc_spd_wm3_vstart_lag0.02 of
+#: benchmarks/results/ablation_arrival/ablation.md, whose seeds 0-4 pass these bars through
+#: benchmarks/learning_curves.py), as the README's main job does
 #: (``python -m sb3_latent_safe.train --algo latent_swppo``)
 LEARN_STEPS = QUICK_LANEKEEP.total_timesteps
 EVAL_SEEDS = QUICK_LANEKEEP.eval_seeds
@@ -671,7 +672,7 @@ def test_learns_lanekeep_close_to_the_scripted_driver(seed):
     ends = [r.termination_reason for r in agent]
     agent_ds, scripted_ds = np.mean([driving_score(r) for r in agent]), np.mean([driving_score(r) for r in scripted])
     agent_return_, scripted_return = np.mean([r.episode_return for r in agent]), np.mean([r.episode_return for r in scripted])
-    # reported, not asserted (the bars hold no cost): the models that complete the route tend to speed
+    # reported, not asserted (the bars hold no cost; the Lagrangian keeps it near 0 on the ablation's seeds)
     agent_cost = np.mean([r.cost for r in agent])
     print(
         f"training seed {seed}, LaneKeep over eval seeds {EVAL_SEEDS}: agent return {agent_return_:.1f}, DS "
