@@ -50,6 +50,7 @@ def tiny_latent() -> dict[str, Any]:
         n_epochs=1,
         imagination_horizon=4,
         collect_interval=2,
+        policy_update_interval=1,  # an actor update after each of the two world-model updates (the default is 3)
         sequence_batch_size=4,
         chunk_length=8,
         seed_steps=64,

@@ -136,9 +136,14 @@ def test_max_std_caps_the_bounded_normal_std_and_survives_save_load(tmp_path):
         th.testing.assert_close(loaded.policy.get_distribution(features).distribution.stddev, std)
 
 
-def test_default_is_bounded_normal_and_percentile():
+def test_defaults_are_the_chosen_schedule():
+    # the ablation's and the TrainMix runs' choice (docs/latent_swppo.md): bounded normal, per-minibatch advantages,
+    # learning rate 1e-4, three world-model updates per actor update, 60 of them per 100 real steps, no entropy bonus
+    model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, device="cpu")
+    assert model.policy.action_dist_name == "bounded_normal" and model.advantage_scale == "minibatch"
+    assert (model.learning_rate, model.n_steps, model.collect_interval, model.policy_update_interval) == (1e-4, 100, 60, 3)
+    assert model.ent_coef == 0.0 and model.cost_rate_limit is None  # the paper's objective unless a limit is given
     model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **TINY)
-    assert model.policy.action_dist_name == "bounded_normal" and model.advantage_scale == "percentile"
     assert model.exploration_noise == 0.0 and model.policy.slow_critic is not None
     clipped = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **{**TINY, "policy_kwargs": dict(action_dist="clipped_gaussian")})
     assert clipped.exploration_noise == 0.1  # the clipped Gaussian keeps the noise it always had
@@ -184,7 +189,7 @@ def test_bounded_distributions_need_finite_bounds():
 
 
 def test_percentile_scale_divides_the_advantages_and_survives_save_load(tmp_path):
-    model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **TINY)
+    model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, advantage_scale="percentile", **TINY)
     model.learn(192)
     low, high = model._return_percentiles
     assert high > low  # the EMA moved
@@ -261,8 +266,20 @@ def test_checkpoint_from_before_action_dist_loads_as_clipped_gaussian_and_acts_a
     assert model.policy.action_dist_name == "clipped_gaussian" and hasattr(model.policy, "log_std")
     assert model.advantage_scale == "minibatch" and model.exploration_noise == 0.1
     assert model.policy.slow_critic is None and model.slow_critic_rate is None
+    # it updated the actor after every world-model update: the default of 3 since then does not reach it
+    assert (
+        model.policy_update_interval == 1
+        and LatentSWPPO.load(DATA / "latent_swppo_d8cb456.zip", device="cpu", policy_update_interval=2).policy_update_interval
+        == 2
+    )
     recorded = np.load(DATA / "latent_swppo_d8cb456_actions.npz")
     state = None
     for frame, expected in zip(recorded["frames"], recorded["actions"], strict=True):
         action, state = model.predict(frame[None], state=state, deterministic=True)
         np.testing.assert_allclose(action[0], expected, rtol=0, atol=1e-6)
+
+
+def test_a_saved_policy_update_interval_is_kept_on_load(tmp_path):
+    model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **{**TINY, "policy_update_interval": 3})
+    model.save(tmp_path / "m.zip")
+    assert LatentSWPPO.load(tmp_path / "m.zip", device="cpu").policy_update_interval == 3

@@ -1,6 +1,8 @@
 """The named LatentSWPPO presets: fresh copies per model, and the quick LaneKeep preset is the ablation's chosen row."""
 
 import os
+import pathlib
+import shlex
 import sys
 
 import gymnasium as gym
@@ -179,11 +181,29 @@ def test_trainmix_benchmark_preset_builds_the_benchmark_model(monkeypatch):
     assert learning_curves.parse_args([]).latent_kwargs == TRAINMIX_BENCHMARK.kwargs()
     env = gym.make(TRAINMIX_BENCHMARK.env_id, **TRAINMIX_BENCHMARK.env_kwargs())
     model = LatentSWPPO("BEVPolicy", env, device="cpu", **TRAINMIX_BENCHMARK.kwargs())
-    assert env.observation_space.shape == (64, 64, 3)
+    assert env.observation_space.shape == (64, 64, 4)  # RGB and the speed channel
     assert tuple(model.policy.world_model.config.encoder_channels) == (16, 32, 64, 128)
     assert model.policy.world_model.config.cost_pos_weight == 1.0
-    assert model.batch_size == 3840 and model.n_epochs == 1 and model.learning_rate == 3e-5
+    assert model.batch_size == 3840 and model.n_epochs == 1 and model.learning_rate == 1e-4
+    assert (model.collect_interval, model.policy_update_interval, model.cost_rate_limit) == (60, 3, 0.02)
     env.close()
+
+
+def test_trainmix_benchmark_preset_is_what_the_committed_trainmix_runs_trained_with(monkeypatch):
+    # each run's commands.txt holds the command line of every session that trained it
+    monkeypatch.syspath_prepend(BENCHMARKS)
+    monkeypatch.setattr(sys, "argv", ["learning_curves.py"])
+    learning_curves = pytest.importorskip("learning_curves")
+    runs = pathlib.Path(BENCHMARKS) / "results" / "learning_curves_30k_lag" / "runs"
+    commands = sorted(runs.glob("latent_swppo_*.commands.txt"))
+    assert commands
+    for path in commands:
+        for line in path.read_text().splitlines():
+            argv = shlex.split(line.split("python benchmarks/learning_curves.py", 1)[1])
+            args = learning_curves.parse_args(argv)
+            assert args.latent_kwargs == TRAINMIX_BENCHMARK.kwargs(), path.name
+            assert {"bev_size": args.bev_size, **args.env_config} == TRAINMIX_BENCHMARK.env_config
+            assert args.train_env_config == TRAINMIX_BENCHMARK.train_env_config
 
 
 def test_world_model_speed_benchmark_times_the_preset_world_model(monkeypatch):

@@ -5,14 +5,16 @@
 # Tuning status: NOT tuned. The networks are the CPU-sized configuration of benchmarks/learning_curves.py
 # (latent_kwargs); the update schedule (n_steps 500, collect_interval 3, sequence_batch_size 8, seed_steps 500)
 # and n_timesteps 2000 are a short CPU budget so that the README's main job ends in a few minutes on 2 cores:
-# a smoke run, not a result. For real runs raise n_timesteps (-n 200000) and use the benchmark's schedule:
-# -params n_steps:100 collect_interval:20 sequence_batch_size:16 seed_steps:1000
+# a smoke run, not a result (one actor update after each world-model update, so that it reaches the actor at all).
+# For real runs raise n_timesteps (-n 200000) and use the benchmark's schedule (TRAINMIX_BENCHMARK):
+# -params n_steps:100 collect_interval:60 policy_update_interval:3 sequence_batch_size:16 seed_steps:1000
 # barrier_coef is 0 (the ablation); the barrier is still trained as a probe with the same eta and alpha. --optimize
 # never samples them (sb3_latent_safe/zoo/samplers.py).
 #
-# Actor and schedule: LatentSWPPO's defaults, picked by benchmarks/results/ablation (docs/latent_swppo.md): the
-# bounded normal actor (DreamerV3's), the percentile advantage scale, a slow critic, and one PPO minibatch of fresh
-# imagination per world-model update (batch_size left to its default, every imagined step) at learning rate 3e-5.
+# Actor and schedule: LatentSWPPO's defaults, picked by the LaneKeep ablation and run on TrainMix (docs/latent_swppo.md):
+# the bounded normal actor (DreamerV3's), per-minibatch advantages, a slow critic, and one PPO minibatch of fresh
+# imagination per actor update (batch_size left to its default, every imagined step) at learning rate 1e-4, with the
+# Lagrange multiplier on the imagined cost at a cost rate of 0.02 per step (not in the paper; null turns it off).
 #
 # Episode cost in the logs: rl_zoo3 wraps envs in SB3's Monitor (no cost); CostMonitor outside it adds `c` to the
 # episode info, ZooEpisodeCostCallback logs rollout/ep_cost_mean and rollout/cost_rate and sums the run up.
@@ -31,8 +33,10 @@ default: &latent_cpu
   chunk_length: 16
   imagination_horizon: 15
   n_epochs: 1
-  learning_rate: 0.00003
+  policy_update_interval: 1
+  learning_rate: 0.0001
   ent_coef: 0.0
+  cost_rate_limit: 0.02
   buffer_size: 50000
   barrier_coef: 0.0
   eta: 0.1

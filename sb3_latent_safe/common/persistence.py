@@ -282,12 +282,13 @@ def _corrupt(where: str, reason: str) -> CorruptCheckpointError:
     )
 
 
-def verify_checkpoint(path: PathLike) -> None:
+def verify_checkpoint(path: PathLike) -> set[str]:
     """
     Check a model zip before loading it: readable as a zip, every member's CRC-32 correct, a ``data`` member.
 
     :param path: file path (``.zip`` appended as SB3 does when the name has no suffix and the file is missing) or a
         seekable binary file object (its position is restored)
+    :return: the attribute names saved in its ``data`` member (empty if that member is not SB3's JSON)
     :raise CorruptCheckpointError: the file is truncated, corrupt or not a model zip
     """
     if isinstance(path, (str, pathlib.Path)):
@@ -308,6 +309,11 @@ def verify_checkpoint(path: PathLike) -> None:
                 raise _corrupt(where, f"member {bad_member!r} fails its CRC-32 check")
             if "data" not in archive.namelist():
                 raise _corrupt(where, "no 'data' member: not an SB3 model zip")
+            try:
+                saved = json.loads(archive.read("data"))
+            except ValueError:
+                saved = {}  # SB3 then reports what it cannot read
+            return set(saved) if isinstance(saved, dict) else set()
     except _DAMAGE_ERRORS as error:
         raise _corrupt(where, f"{type(error).__name__}: {error}") from error
     finally:
@@ -340,7 +346,11 @@ def load_checkpoint(
         ``BaseAlgorithm.load``
     :raise CorruptCheckpointError: the file is truncated or corrupt
     """
-    verify_checkpoint(path)
+    saved = verify_checkpoint(path)
+    # attributes that a checkpoint from before their introduction lacks get the value it trained with, not today's
+    # constructor default (SB3's load builds the model with the defaults, then sets what was saved)
+    legacy = {name: value for name, value in getattr(cls, "absent_attribute_values", {}).items() if name not in saved}
+    kwargs = {**legacy, **kwargs}
     base_load = _base_load if _base_load is not None else (lambda *args, **kw: BaseAlgorithm.load.__func__(cls, *args, **kw))  # type: ignore[attr-defined]
     where = f"checkpoint {str(path)!r}" if isinstance(path, (str, pathlib.Path)) else "checkpoint (file object)"
     try:
@@ -378,6 +388,9 @@ class PersistenceMixin:
 
     #: whether ``save()`` stores the RNG states by default
     save_rng_state: ClassVar[bool] = True
+    #: the value of each attribute that checkpoints saved before it existed trained with, where the constructor's
+    #: default has since changed: ``load()`` gives it to a checkpoint that lacks the attribute
+    absent_attribute_values: ClassVar[dict[str, Any]] = {}
 
     def save(
         self,

@@ -107,11 +107,17 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
     ``sequence_batch_size * chunk_length * imagination_horizon`` imagined steps of each update;
     ``rollout_buffer_class`` must be an :class:`ImaginationBuffer` (sub)class.
 
+    The defaults of the update schedule are the ones the ablation picked and the TrainMix runs train with
+    (docs/latent_swppo.md, Results): 100 real steps per iteration, 60 world-model updates and after every third of
+    them one imagination and one PPO minibatch of all its steps (0.2 actor steps per env step) at learning rate 1e-4,
+    advantages normalised per minibatch, no entropy bonus. ``cost_rate_limit`` stays off: the cost a task may spend
+    is the user's to set (the presets in :mod:`sb3_latent_safe.latent_swppo.presets` set 0.02).
+
     :param policy: ``"BEVPolicy"`` or a subclass of :class:`~sb3_latent_safe.latent_swppo.policies.BEVPolicy`
     :param env: an env with channel-first (or channel-last, transposed by SB3) ``uint8`` frames, a 1-D ``Box``
         action space and ``info["cost"]`` on every step; a single gym env gets a ``CostMonitor``
     :param learning_rate: learning rate of the actor-critic and the barrier (a float or a schedule)
-    :param n_steps: real env steps per env per iteration (Algorithm 1's ``T / R``)
+    :param n_steps: real env steps per env per iteration (Algorithm 1's ``T / R``; default 100)
     :param batch_size: PPO minibatch size over imagined steps; None (default): all of an update's imagined steps in one
         minibatch, so that every actor step sees fresh imagination (the schedule benchmarks/results/ablation picked)
     :param n_epochs: PPO epochs over each update's imagined steps
@@ -121,10 +127,11 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
     :param clip_range_vf: value clipping, ``None`` for none
     :param normalize_advantage: the older spelling of ``advantage_scale``: True is ``"minibatch"``, False ``"none"``;
         None (default): given by ``advantage_scale`` (an error if both are given and disagree)
-    :param advantage_scale: how the imagined advantages are scaled before the PPO loss: ``"percentile"``
-        (default; DreamerV3) divides them by ``max(1, S)``, ``S`` an EMA (rate ``RETURN_SCALE_RATE``) of the 5th to
-        95th percentile range of the lambda-returns of each imagination (small returns are never scaled up; the
-        EMA is saved with the model); ``"minibatch"`` normalises them per minibatch (SB3's PPO); ``"none"``
+    :param advantage_scale: how the imagined advantages are scaled before the PPO loss: ``"minibatch"`` (default,
+        None) normalises them per minibatch (SB3's PPO); ``"percentile"`` (DreamerV3) divides them by
+        ``max(1, S)``, ``S`` an EMA (rate ``RETURN_SCALE_RATE``) of the 5th to 95th percentile range of the
+        lambda-returns of each imagination (small returns are never scaled up; the EMA is saved with the model);
+        ``"none"``
     :param ent_coef: entropy bonus coefficient
     :param vf_coef: value loss coefficient (Eq. 13)
     :param max_grad_norm: gradient-norm clip of the actor-critic and barrier updates
@@ -140,7 +147,7 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
     :param seed: random seed
     :param device: ``"auto"``, ``"cpu"``, ``"cuda"``, ...
     :param imagination_horizon: ``H``, imagined steps from each start state
-    :param collect_interval: ``C``, world-model and policy updates per iteration
+    :param collect_interval: ``C``, world-model updates per iteration (default 60)
     :param sequence_batch_size: ``B``, chunks per world-model batch (``B * L`` start states for imagination)
     :param chunk_length: ``L``, steps per chunk
     :param seed_steps: uniform random actions until the replay buffer holds this many steps (Algorithm 1's seed data)
@@ -154,7 +161,8 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
     :param exploration_noise: std of the Gaussian noise added to the sampled action in the real env (after the
         seed phase), clipped to the action bounds; 0 disables it; None (default): 0.1 for the clipped Gaussian, 0 for
         the bounded distributions (their own std explores)
-    :param policy_update_interval: world-model updates per imagination and actor-critic update (1: after each)
+    :param policy_update_interval: world-model updates per imagination and actor-critic update (default 3, so that
+        the world model keeps up with the policy; 1: after each, as checkpoints from before the option trained)
     :param slow_critic_rate: the imagined values (GAE baselines and bootstrap) come from a slow copy of the critic,
         moved towards the critic by this fraction after every actor-critic step (DreamerV2's target critic, as an
         EMA); None: the online critic (checkpoints from before the option)
@@ -189,6 +197,8 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
     default_tb_log_name: ClassVar[str] = "LatentSWPPO"
     #: EMA rate of the percentile return scale (DreamerV3: 0.01)
     RETURN_SCALE_RATE: ClassVar[float] = 0.01
+    #: checkpoints from before ``policy_update_interval`` existed updated the actor after every world-model update
+    absent_attribute_values: ClassVar[dict[str, Any]] = {"policy_update_interval": 1}
 
     policy: BEVPolicy
     replay_buffer: SequenceReplayBuffer
@@ -198,8 +208,8 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         self,
         policy: str | type[BEVPolicy],
         env: GymEnv | str | None,
-        learning_rate: float | Schedule = 3e-5,
-        n_steps: int = 500,
+        learning_rate: float | Schedule = 1e-4,
+        n_steps: int = 100,
         batch_size: int | None = None,
         n_epochs: int = 1,
         gamma: float = 0.99,
@@ -207,7 +217,7 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         clip_range: float | Schedule = 0.2,
         clip_range_vf: None | float | Schedule = None,
         normalize_advantage: bool | None = None,
-        ent_coef: float = 1e-3,
+        ent_coef: float = 0.0,
         vf_coef: float = 0.5,
         max_grad_norm: float = 0.5,
         use_sde: bool = False,
@@ -223,18 +233,18 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         device: th.device | str = "auto",
         # Algorithm 1: world model, replay and imagination
         imagination_horizon: int = 15,
-        collect_interval: int = 50,
+        collect_interval: int = 60,
         sequence_batch_size: int = 16,
-        chunk_length: int = 32,
+        chunk_length: int = 16,
         seed_steps: int = 1000,
-        seed_episodes: int = 5,
+        seed_episodes: int = 0,
         replay_recent_fraction: float = 0.0,
         replay_recent_steps: int | None = None,
         exploration_noise: float | None = None,
         buffer_size: int = 100_000,
         world_model_kwargs: dict[str, Any] | None = None,
         advantage_scale: str | None = None,
-        policy_update_interval: int = 1,
+        policy_update_interval: int = 3,
         slow_critic_rate: float | None = 0.02,
         # Algorithm 1: barrier (Eq. 9, 12)
         barrier_coef: float = 1.0,
@@ -446,7 +456,7 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         # Checked here rather than in __init__ so that load() checks the saved hyperparameters too.
         self._check_arguments()
         if self.advantage_scale is None:  # normalize_advantage None: the default; a bool: its older meaning
-            self.advantage_scale = {None: "percentile", True: "minibatch", False: "none"}[self.normalize_advantage]
+            self.advantage_scale = {None: "minibatch", True: "minibatch", False: "none"}[self.normalize_advantage]
         # kept in step with advantage_scale (so that a reload checks as consistent): None for the percentile scale
         self.normalize_advantage = {"minibatch": True, "none": False}.get(self.advantage_scale)
         # SB3's load() restores the saved EMAs through JSON, as a list

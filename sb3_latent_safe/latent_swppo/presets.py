@@ -14,11 +14,20 @@ limit). The action distribution and slow critic are LatentSWPPO's defaults (``be
 
 ``TRAINMIX_BENCHMARK`` is the configuration of the TrainMix learning curves (``benchmarks/learning_curves.py``'s
 default ``--latent-kwargs``, for LatentSWPPO and LatentPPO alike; results in
-``benchmarks/results/learning_curves_30k_cpw1/`` for the latent agents): 64 px frames, a four-layer encoder and the
-ablation's first chosen schedule (row ``s0.4_lr3e-5``: one minibatch of fresh imagination per world-model update at
-learning rate 3e-5), on the scenarios' own reward and starts. Its cost head is unweighted (``cost_pos_weight`` 1):
-at 10 the agents crawled or braked to a stop, on LaneKeep (3 of 4 seeds) and on TrainMix (seed 0, final return 20.8
-against 52.4 at 1; docs/latent_swppo.md, "Safety on LaneKeep").
+``benchmarks/results/learning_curves_30k_lag/``): 64 px frames with the speed channel, a four-layer encoder and the
+quick preset's schedule at half its world-model updates (60 per 100 real steps, an actor update after every third:
+at 64 px the 120 would make 30k env steps about 5 h per seed), learning rate 1e-4, per-minibatch advantages, the
+Lagrangian at a cost rate of 0.02, and in training only the exploring start speeds and the discounted completion
+term (:attr:`Preset.train_env_config`; ``benchmarks/learning_curves.py`` takes the env parts as ``--env-config``
+and ``--train-env-config``, spelled out in the runs' commands). Its cost head is unweighted (``cost_pos_weight``
+1): at 10 the agents crawled or braked to a stop, on LaneKeep (3 of 4 seeds) and on TrainMix (seed 0, final return
+20.8 against 52.4 at 1; docs/latent_swppo.md, "Safety on LaneKeep"). Until 2026-12-18 it was 20 world-model updates
+per 100 steps, each followed by an actor update, at learning rate 3e-5 with the percentile advantage scale, no
+Lagrangian, on the scenarios' own reward and starts without the speed channel: the runs in
+``benchmarks/results/learning_curves_30k_cpw1/`` and older, and the configuration that the speed figures of
+``benchmarks/results/throughput.md`` and ``latent_profile.md`` are measured at (``collect_interval`` 20,
+``policy_update_interval`` 1, ``learning_rate`` 3e-5, ``advantage_scale`` "percentile", ``cost_rate_limit`` None as
+``--latent-kwargs`` give it back).
 """
 
 from __future__ import annotations
@@ -103,17 +112,19 @@ QUICK_LANEKEEP = Preset(
 
 TRAINMIX_BENCHMARK = Preset(
     env_id="SafeBEV-TrainMix-v0",
-    env_config={"bev_size": 64},
+    env_config={"bev_size": 64, "bev_speed_channel": True},
     total_timesteps=30_000,
     algo_kwargs=dict(
         n_steps=100,
-        collect_interval=20,
+        collect_interval=60,
+        policy_update_interval=3,
         sequence_batch_size=16,
         chunk_length=16,
         imagination_horizon=15,
         batch_size=3840,  # every imagined step (B * L * H) in one minibatch: the ablation's schedule
         n_epochs=1,
-        learning_rate=3e-5,
+        learning_rate=1e-4,
+        advantage_scale="minibatch",
         ent_coef=0.0,
         seed_steps=1000,
         seed_episodes=0,
@@ -130,7 +141,9 @@ TRAINMIX_BENCHMARK = Preset(
         ),
         policy_kwargs=dict(net_arch=[64, 64]),
         barrier_kwargs=dict(net_arch=[64, 64]),
+        cost_rate_limit=0.02,
     ),
+    train_env_config={"reward_completion_discount": 0.99, "start_speed_range": [0.3, 1.3]},
 )
 
 PRESETS: dict[str, Preset] = {"quick-lanekeep": QUICK_LANEKEEP, "trainmix-benchmark": TRAINMIX_BENCHMARK}
