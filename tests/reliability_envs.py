@@ -151,6 +151,7 @@ _LATENT = dict(
     n_epochs=1,
     imagination_horizon=3,
     collect_interval=1,
+    policy_update_interval=1,  # an actor update in every train(), so that every optimizer has state (default: 3)
     sequence_batch_size=4,  # with 2, the resumed half's chunks missed its new steps: the env RNG went unmeasured
     chunk_length=8,
     seed_steps=16,
