@@ -85,8 +85,9 @@ def sample_params(trial: Any, algorithm: type[BaseAlgorithm]) -> dict[str, Any]:
     if "imagination_horizon" in accepted:
         raw["imagination_horizon"] = trial.suggest_categorical("imagination_horizon", [5, 10, 15])
     if "policy_update_interval" in accepted:
-        # the actor's learning per env step, the lever of benchmarks/results/ablation (with the learning rate)
-        raw["policy_update_interval"] = trial.suggest_categorical("policy_update_interval", [1, 2, 4])
+        # the actor's learning per env step, the lever of benchmarks/results/ablation (with the learning rate); 3 is
+        # LatentSWPPO's default
+        raw["policy_update_interval"] = trial.suggest_categorical("policy_update_interval", [1, 2, 3, 4])
     if "exploration_noise" in accepted:
         raw["exploration_noise"] = trial.suggest_float("exploration_noise", 0.0, 0.3)
     if "tau" in accepted:
