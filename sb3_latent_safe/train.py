@@ -163,8 +163,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--log-dir", default="runs")
     parser.add_argument(
         "--threads", type=int, default=1,
-        help="torch intra-op threads (default 1: these small networks gain nothing from more on a 2-core machine, and "
-        "one thread gives the LaneKeep learning test's exact figures)",
+        help="torch intra-op threads (default 1: one thread gives the LaneKeep learning test's exact figures; on an "
+        "idle 2-core machine 2 threads made the preset's world-model update 1.45x faster, with other float rounding)",
     )  # fmt: skip
     args = parser.parse_args(argv)
     env_id = args.env or QUICK_LANEKEEP.env_id
