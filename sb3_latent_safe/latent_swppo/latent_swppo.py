@@ -456,7 +456,7 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         # Checked here rather than in __init__ so that load() checks the saved hyperparameters too.
         self._check_arguments()
         if self.advantage_scale is None:  # normalize_advantage None: the default; a bool: its older meaning
-            self.advantage_scale = {None: "minibatch", True: "minibatch", False: "none"}[self.normalize_advantage]
+            self.advantage_scale = "none" if self.normalize_advantage is False else "minibatch"
         # kept in step with advantage_scale (so that a reload checks as consistent): None for the percentile scale
         self.normalize_advantage = {"minibatch": True, "none": False}.get(self.advantage_scale)
         # SB3's load() restores the saved EMAs through JSON, as a list
