@@ -21,8 +21,9 @@ Resumable, for runs that span several working periods: rows are appended and flu
 under ``checkpoint_dir/<algo>_<env>_seed<seed>/``. A later call with the same arguments skips finished runs,
 resumes unfinished ones from their checkpoint (rows past the checkpoint are dropped; the episode in progress is
 lost and the env is reset with seed ``seed + env_steps``), and restarts from scratch a run with rows but no
-checkpoint. The final checkpoint's ``model.zip`` is the trained model that ``python -m sb3_latent_safe.evaluate``
-and ``benchmarks/tables.py`` evaluate; a larger ``--total-env-steps`` later extends a finished run from it.
+checkpoint (after copying its rows to ``checkpoint_dir/<run>/rows_without_checkpoint/``, and saying so). The final
+checkpoint's ``model.zip`` is the trained model that ``python -m sb3_latent_safe.evaluate`` and
+``benchmarks/tables.py`` evaluate; a larger ``--total-env-steps`` later extends a finished run from it.
 Two processes may train different (algo, seed) pairs into the same folders at once (e.g. one per core), never the
 same pair.
 
@@ -67,6 +68,7 @@ import json
 import os
 import random
 import shlex
+import shutil
 import sys
 import time
 import warnings
@@ -710,6 +712,30 @@ def diagnostics_csv(path: str) -> str:
     return path.removesuffix(".csv") + ".diagnostics.csv"
 
 
+def keep_a_copy_of_rows_without_checkpoint(path: str, folder: str) -> str | None:
+    """
+    Before a run with rows but no checkpoint restarts from scratch (a lost or mistyped ``--checkpoint-dir``), copy
+    its learning-curve, evaluation and diagnostics CSVs to ``folder/rows_without_checkpoint/<time>/`` and say so:
+    the restart drops those rows from ``<out>/runs/``, the copy keeps them (out of the results, which read ``runs/``).
+
+    :return: the folder of the copy, or None when the run had no rows
+    """
+    files = [f for f in (path, eval_csv(path), diagnostics_csv(path)) if len(read_rows(f))]
+    if not files:
+        return None
+    copy = os.path.join(folder, "rows_without_checkpoint", time.strftime("%Y%m%d-%H%M%S"))
+    os.makedirs(copy, exist_ok=True)
+    for file in files:
+        shutil.copy2(file, copy)
+    steps = max((int(r["env_steps"]) for r in read_rows(path)), default=0)
+    print(
+        f"{os.path.basename(path)}: rows up to {steps} env steps but no checkpoint in {folder}: the run restarts from "
+        f"scratch and drops them; a copy is in {copy}",
+        flush=True,
+    )
+    return copy
+
+
 def truncate_csv(path: str, keep_up_to: int) -> None:
     """Drop the rows of a one-run CSV (``env_steps`` column) past ``keep_up_to`` env steps; the file if none is left."""
     if not os.path.exists(path):
@@ -747,6 +773,7 @@ def train_run(algo: str, seed: int, args: Args, path: str) -> None:
     checkpoint_every = args.checkpoint_every and -(-args.checkpoint_every // args.log_every) * args.log_every
     loaded = load_checkpoint(folder, algo, args, seed)
     if loaded is None:
+        keep_a_copy_of_rows_without_checkpoint(path, folder)
         truncate_run(path, algo, args.env_id, seed, keep_up_to=0)
         truncate_csv(eval_csv(path), keep_up_to=-1)
         if os.path.exists(os.path.join(folder, "best_model.zip")):

@@ -2,8 +2,11 @@
 runs the evaluations with best-model keeping and the per-update diagnostics CSV."""
 
 import csv
+import dataclasses
+import glob
 import json
 import os
+import pathlib
 import random
 import time
 from types import SimpleNamespace
@@ -270,6 +273,35 @@ def test_best_evaluation_and_its_model_survive_resume(tmp_path):
     assert (state["env_steps"], state["best_eval_return"], state["best_eval_step"]) == (256, 1e6, 64)
     with open(os.path.join(folder, "best_model.zip"), "rb") as file:
         assert file.read() == best_model
+
+
+def test_a_restart_without_checkpoint_keeps_a_copy_of_the_rows_it_drops(tmp_path, capsys):
+    args = tiny_args(tmp_path, "ppo", total=128)
+    learning_curves.run(args)
+    path, folder = run_files(args, "ppo")
+    files = (path, learning_curves.eval_csv(path))
+    before = {os.path.basename(f): pathlib.Path(f).read_text() for f in files}
+    assert all(len(read_csv(f)) >= 2 for f in files)
+    # as on a new machine: the rows came with the repository, the git-ignored checkpoints did not
+    lost_checkpoints = dataclasses.replace(
+        args, total_env_steps=192, eval_every=0, checkpoint_dir=str(tmp_path / "fresh_checkpoints")
+    )  # a longer budget: a finished run is skipped, checkpoint or not
+    capsys.readouterr()
+
+    learning_curves.run(lost_checkpoints)
+    printed = capsys.readouterr().out
+    assert "no checkpoint" in printed and "rows_without_checkpoint" in printed
+    (copy,) = glob.glob(os.path.join(lost_checkpoints.checkpoint_dir, "*", "rows_without_checkpoint", "*"))
+    assert {p.name: p.read_text() for p in pathlib.Path(copy).iterdir()} == before
+    assert not os.path.exists(learning_curves.eval_csv(path))  # the restart evaluates nothing: its rows are gone
+    assert [r["env_steps"] for r in read_csv(path)] == ["64", "128", "192"]  # the new run's rows only
+
+
+def test_a_run_from_scratch_without_rows_copies_nothing(tmp_path, capsys):
+    args = tiny_args(tmp_path, "ppo", total=64, eval_every=0)
+    learning_curves.run(args)
+    assert "no checkpoint" not in capsys.readouterr().out
+    assert not glob.glob(os.path.join(args.checkpoint_dir, "*", "rows_without_checkpoint"))
 
 
 class LateKeyLatentSWPPO(LatentSWPPO):
