@@ -48,6 +48,15 @@ algorithms with a ``train_diagnostics`` dict (the latent agents: everything thei
 the others; columns ``env_steps,n_updates`` then the sorted keys (a later new key rewrites the file with the union
 of the columns, earlier cells empty). A resumed run drops the rows past its checkpoint's env steps or updates.
 
+Training episodes, ``<out>/runs/<run>.episodes.csv``, one row per episode that ended (the episodes behind
+``ep_return_mean``, so a mix's scenarios can be told apart)::
+
+    env_steps,scenario,return,cost,length,ended_by,route_progress
+
+(``scenario``: ``info["scenario"]``; ``ended_by``: ``info["termination_reason"]``, ``time_limit`` for a truncation;
+written with each curve row, and dropped past the checkpoint on resume as the curve rows are). The summary's table
+per scenario reads them.
+
 After every run (and with ``--plot-only``) it rewrites ``learning_curves_<env>.png`` (return, EpCost, CostRate
 against env steps and against wall-clock hours; mean over seeds, band = ± 1 std over seeds) and
 ``summary_<env>.md`` (final return = mean of the last 10 % of a curve, mean ± std over seeds, the headline; wall
@@ -106,12 +115,14 @@ EVAL_COLUMNS = (
 )
 #: the leading columns of ``<run>.diagnostics.csv``; the keys of ``model.train_diagnostics`` follow, sorted
 DIAGNOSTICS_COLUMNS = ("env_steps", "n_updates")
-#: the fraction of a curve (by env steps) whose mean is the "final" value
+#: the columns of ``<run>.episodes.csv``, one row per training episode (``env_steps``: when it ended)
+EPISODE_COLUMNS = ("env_steps", "scenario", "return", "cost", "length", "ended_by", "route_progress")
 #: issue 18's collapse check: a run collapsed if its final return < COLLAPSE_FRACTION x its best trailing window
 COLLAPSE_FRACTION = 0.8
 COLLAPSE_WINDOW = 1500
 #: where the summary reads each run's trailing return (issue 18: PPO's final reached by 10k env steps)
 EARLY_STEPS = 10_000
+#: the fraction of a curve (by env steps) whose mean is the "final" value
 FINAL_FRACTION = 0.1
 
 
@@ -382,6 +393,7 @@ class CurveLogger(BaseCallback):
         self.checkpoint_replay_buffer = checkpoint_replay_buffer
         self.returns: list[float] = []
         self.costs: list[float] = []
+        self.episodes: list[dict[str, Any]] = []
         state = state or {}
         self.total_cost = float(state.get("total_cost", 0.0))
         self.next_row = int(state.get("next_row", log_every))
@@ -399,6 +411,7 @@ class CurveLogger(BaseCallback):
             if "episode" in info:
                 self.returns.append(float(info["episode"]["r"]))
                 self.costs.append(float(info["episode"]["c"]))
+                self.episodes.append(self._episode_row(info))
         if self.num_timesteps >= self.next_row:
             self.write()
             while self.next_row <= self.num_timesteps:
@@ -447,6 +460,30 @@ class CurveLogger(BaseCallback):
                 writer.writeheader()
             writer.writerow(self._row())
         self.returns, self.costs = [], []
+        if self.episodes:
+            path = episodes_csv(self.csv_path)
+            new = not os.path.exists(path) or os.path.getsize(path) == 0
+            with open(path, "a", newline="") as file:
+                writer = csv.DictWriter(file, EPISODE_COLUMNS)
+                if new:
+                    writer.writeheader()
+                writer.writerows(self.episodes)
+            self.episodes = []
+
+    def _episode_row(self, info: dict[str, Any]) -> dict[str, Any]:
+        """One training episode that ended on this step: its scenario (``info["scenario"]``: which one of a mix), its
+        return, cost and length (the monitor's), why it ended, and its route progress."""
+        reason = info.get("termination_reason") or ("time_limit" if info.get("TimeLimit.truncated") else "")
+        progress = info.get("route_progress")
+        return {
+            "env_steps": self.num_timesteps,
+            "scenario": info.get("scenario", ""),
+            "return": round(float(info["episode"]["r"]), 4),
+            "cost": round(float(info["episode"]["c"]), 4),
+            "length": int(info["episode"]["l"]),
+            "ended_by": reason,
+            "route_progress": "" if progress is None else round(float(progress), 4),
+        }
 
     def _row(self) -> dict[str, Any]:
         return dict(
@@ -661,7 +698,7 @@ def all_rows(folder: str) -> list[dict[str, str]]:
     versions of this script for the runs that have no file of their own."""
     rows: list[dict[str, str]] = []
     for path in sorted(glob.glob(os.path.join(folder, "runs", "*.csv"))):
-        if not path.endswith((".eval.csv", ".diagnostics.csv")):
+        if not path.endswith((".eval.csv", ".diagnostics.csv", ".episodes.csv")):
             rows += read_rows(path)
     have = {(r["algo"], r["env"], r["seed"]) for r in rows}
     rows += [r for r in read_rows(os.path.join(folder, "learning_curves.csv")) if (r["algo"], r["env"], r["seed"]) not in have]
@@ -715,12 +752,12 @@ def diagnostics_csv(path: str) -> str:
 def keep_a_copy_of_rows_without_checkpoint(path: str, folder: str) -> str | None:
     """
     Before a run with rows but no checkpoint restarts from scratch (a lost or mistyped ``--checkpoint-dir``), copy
-    its learning-curve, evaluation and diagnostics CSVs to ``folder/rows_without_checkpoint/<time>/`` and say so:
+    its learning-curve, evaluation, diagnostics and episode CSVs to ``folder/rows_without_checkpoint/<time>/`` and say so:
     the restart drops those rows from ``<out>/runs/``, the copy keeps them (out of the results, which read ``runs/``).
 
     :return: the folder of the copy, or None when the run had no rows
     """
-    files = [f for f in (path, eval_csv(path), diagnostics_csv(path)) if len(read_rows(f))]
+    files = [f for f in (path, eval_csv(path), diagnostics_csv(path), episodes_csv(path)) if len(read_rows(f))]
     if not files:
         return None
     copy = os.path.join(folder, "rows_without_checkpoint", time.strftime("%Y%m%d-%H%M%S"))
@@ -734,6 +771,11 @@ def keep_a_copy_of_rows_without_checkpoint(path: str, folder: str) -> str | None
         flush=True,
     )
     return copy
+
+
+def episodes_csv(path: str) -> str:
+    """The training episodes of the run whose learning-curve CSV is ``path``: ``<out>/runs/<run>.episodes.csv``."""
+    return path.removesuffix(".csv") + ".episodes.csv"
 
 
 def truncate_csv(path: str, keep_up_to: int) -> None:
@@ -776,6 +818,7 @@ def train_run(algo: str, seed: int, args: Args, path: str) -> None:
         keep_a_copy_of_rows_without_checkpoint(path, folder)
         truncate_run(path, algo, args.env_id, seed, keep_up_to=0)
         truncate_csv(eval_csv(path), keep_up_to=-1)
+        truncate_csv(episodes_csv(path), keep_up_to=-1)
         if os.path.exists(os.path.join(folder, "best_model.zip")):
             os.remove(os.path.join(folder, "best_model.zip"))  # an earlier attempt's
         model, state = make_model(algo, args, seed), None
@@ -785,6 +828,7 @@ def train_run(algo: str, seed: int, args: Args, path: str) -> None:
         model, state = loaded
         truncate_run(path, algo, args.env_id, seed, keep_up_to=int(state["env_steps"]))
         truncate_csv(eval_csv(path), keep_up_to=int(state["env_steps"]))
+        truncate_csv(episodes_csv(path), keep_up_to=int(state["env_steps"]))
         remaining, reset = max(args.total_env_steps - model.num_timesteps, 0), False
         # the update of a train() right after the checkpoint's step is not in the checkpoint: keep_updates_up_to
         diagnostics = DiagnosticsLogger(diagnostics_csv(path), int(state["env_steps"]), int(getattr(model, "_n_updates", 0)))
@@ -987,6 +1031,41 @@ def stability_lines(data: dict[str, dict[int, dict[str, np.ndarray]]]) -> list[s
     return lines
 
 
+def scenario_lines(folder: str, env_id: str, data: dict[str, dict[int, dict[str, np.ndarray]]]) -> list[str]:
+    """Markdown: per algorithm and scenario, the training episodes that ended in the last ``FINAL_FRACTION`` of each
+    run's env steps (``runs/<run>.episodes.csv``): mean return (mean ± std over seeds of each run's mean), episodes,
+    share that completed the route. Empty when no run of ``data`` has an episodes file."""
+    table: dict[tuple[str, str], dict[str, list]] = {}
+    for algo, by_seed in data.items():
+        for seed, curve in by_seed.items():
+            episodes = read_rows(episodes_csv(run_csv(folder, algo, env_id, seed)))
+            start = curve["env_steps"][-1] * (1.0 - FINAL_FRACTION)
+            final = [e for e in episodes if int(e["env_steps"]) > start]
+            for scenario in sorted({e["scenario"] for e in final}):
+                mine = [e for e in final if e["scenario"] == scenario]
+                cell = table.setdefault((algo, scenario), {"returns": [], "episodes": 0, "completed": 0})
+                cell["returns"].append(float(np.mean([float(e["return"]) for e in mine])))
+                cell["episodes"] += len(mine)
+                cell["completed"] += sum(e["ended_by"] == "route_completed" for e in mine)
+    if not table:
+        return []
+    lines = [
+        f"Per scenario: the training episodes that ended in the last {FINAL_FRACTION:.0%} of each run's env steps "
+        "(runs/<run>.episodes.csv; runs without that file are left out): mean return, mean ± std over the seeds' "
+        "means; episodes and routes completed summed over seeds.",
+        "",
+        "| algo | scenario | seeds | episodes | final return | routes completed |",
+        "|---|---|---|---|---|---|",
+    ]
+    for (algo, scenario), cell in table.items():
+        returns = np.array(cell["returns"])
+        lines.append(
+            f"| {algo} | {scenario or '-'} | {len(returns)} | {cell['episodes']} | {returns.mean():.1f} ± "
+            f"{returns.std():.1f} | {cell['completed'] / cell['episodes']:.0%} |"
+        )
+    return lines
+
+
 def summary(folder: str, env_id: str) -> str:
     """Markdown: per algorithm, final return / EpCost / CostRate (mean ± std over seeds), steps, wall time, steps/s,
     and the best and last evaluation returns."""
@@ -1044,6 +1123,9 @@ def summary(folder: str, env_id: str) -> str:
                 f"{f'{ppo_steps / steps:.2f}' if reached and not np.isnan(ppo_steps) else '-'} |"
             )
     lines += ["", *stability_lines(data)]
+    per_scenario = scenario_lines(folder, env_id, data)
+    if per_scenario:
+        lines += ["", *per_scenario]
     lines += ["", "Commands (per run, every session that trained it):", ""]
     for path in commands:
         with open(path) as file:

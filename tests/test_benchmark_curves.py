@@ -279,7 +279,7 @@ def test_a_restart_without_checkpoint_keeps_a_copy_of_the_rows_it_drops(tmp_path
     args = tiny_args(tmp_path, "ppo", total=128)
     learning_curves.run(args)
     path, folder = run_files(args, "ppo")
-    files = (path, learning_curves.eval_csv(path))
+    files = (path, learning_curves.eval_csv(path), learning_curves.episodes_csv(path))
     before = {os.path.basename(f): pathlib.Path(f).read_text() for f in files}
     assert all(len(read_csv(f)) >= 2 for f in files)
     # as on a new machine: the rows came with the repository, the git-ignored checkpoints did not
@@ -302,6 +302,45 @@ def test_a_run_from_scratch_without_rows_copies_nothing(tmp_path, capsys):
     learning_curves.run(args)
     assert "no checkpoint" not in capsys.readouterr().out
     assert not glob.glob(os.path.join(args.checkpoint_dir, "*", "rows_without_checkpoint"))
+
+
+def test_episode_rows_are_the_episodes_behind_each_curve_row(tmp_path):
+    args = tiny_args(tmp_path, "ppo", total=256, eval_every=0)
+    learning_curves.run(args)
+    path, _ = run_files(args, "ppo")
+    episodes = read_csv(learning_curves.episodes_csv(path))
+    assert len(episodes) >= 3 and {e["scenario"] for e in episodes} == {ENV}
+    assert all(e["ended_by"] for e in episodes)  # every LaneKeep episode ends for a reason or at the time limit
+    previous = 0
+    for row in read_csv(path):
+        mine = [e for e in episodes if previous < int(e["env_steps"]) <= int(row["env_steps"])]
+        if row["ep_return_mean"]:
+            assert np.mean([float(e["return"]) for e in mine]) == pytest.approx(float(row["ep_return_mean"]), abs=1e-3)
+            assert np.mean([float(e["cost"]) for e in mine]) == pytest.approx(float(row["ep_cost_mean"]), abs=1e-3)
+        else:
+            assert not mine
+        previous = int(row["env_steps"])
+    assert sum(int(e["length"]) for e in episodes) <= 256
+
+    lines = learning_curves.summary(args.out, ENV).splitlines()
+    final = [e for e in episodes if int(e["env_steps"]) > 256 * (1 - learning_curves.FINAL_FRACTION)]
+    (line,) = [x for x in lines if x.startswith(f"| ppo | {ENV} |")]
+    assert line.split("|")[3:5] == [" 1 ", f" {len(final)} "]
+    assert f"{np.mean([float(e['return']) for e in final]):.1f} ± 0.0" in line
+
+
+def test_resume_drops_the_episode_rows_past_the_checkpoint(tmp_path):
+    learning_curves.run(tiny_args(tmp_path, "ppo", total=128, eval_every=0))
+    path, _ = run_files(tiny_args(tmp_path, "ppo"), "ppo")
+    first = read_csv(learning_curves.episodes_csv(path))
+    with open(learning_curves.episodes_csv(path), "a", newline="") as file:  # an episode of a lost session
+        csv.writer(file).writerow([150, ENV, 999.0, 0.0, 10, "time_limit", 0.5])
+
+    learning_curves.run(tiny_args(tmp_path, "ppo", total=256, eval_every=0))
+    episodes = read_csv(learning_curves.episodes_csv(path))
+    assert episodes[: len(first)] == first and "999.0" not in {e["return"] for e in episodes}
+    steps = [int(e["env_steps"]) for e in episodes]
+    assert steps == sorted(steps) and steps[-1] > 128
 
 
 class LateKeyLatentSWPPO(LatentSWPPO):
