@@ -453,22 +453,9 @@ class CurveLogger(BaseCallback):
             save_checkpoint(self.checkpoint_folder, self.model, self.state(), self.checkpoint_replay_buffer)
 
     def write(self) -> None:
-        new = not os.path.exists(self.csv_path) or os.path.getsize(self.csv_path) == 0
-        with open(self.csv_path, "a", newline="") as file:
-            writer = csv.DictWriter(file, COLUMNS)
-            if new:
-                writer.writeheader()
-            writer.writerow(self._row())
-        self.returns, self.costs = [], []
-        if self.episodes:
-            path = episodes_csv(self.csv_path)
-            new = not os.path.exists(path) or os.path.getsize(path) == 0
-            with open(path, "a", newline="") as file:
-                writer = csv.DictWriter(file, EPISODE_COLUMNS)
-                if new:
-                    writer.writeheader()
-                writer.writerows(self.episodes)
-            self.episodes = []
+        append_rows(self.csv_path, COLUMNS, [self._row()])
+        append_rows(episodes_csv(self.csv_path), EPISODE_COLUMNS, self.episodes)
+        self.returns, self.costs, self.episodes = [], [], []
 
     def _episode_row(self, info: dict[str, Any]) -> dict[str, Any]:
         """One training episode that ended on this step: its scenario (``info["scenario"]``: which one of a mix), its
@@ -599,12 +586,7 @@ class Evaluator(EvalCallback):
                 self._progress.append(float(info["route_progress"]))
 
     def write(self, row: dict[str, Any]) -> None:
-        new = not os.path.exists(self.csv_path) or os.path.getsize(self.csv_path) == 0
-        with open(self.csv_path, "a", newline="") as file:
-            writer = csv.DictWriter(file, EVAL_COLUMNS)
-            if new:
-                writer.writeheader()
-            writer.writerow(row)
+        append_rows(self.csv_path, EVAL_COLUMNS, [row])
 
     def state(self) -> dict[str, Any]:
         finite = bool(np.isfinite(self.best_mean_reward))
@@ -678,6 +660,19 @@ class DiagnosticsLogger(BaseCallback):
             writer.writeheader()
             writer.writerows(self.rows)
         os.replace(self.csv_path + ".tmp", self.csv_path)
+
+
+def append_rows(path: str, columns: tuple[str, ...], rows: list[dict[str, Any]]) -> None:
+    """Append ``rows`` to the CSV at ``path`` (the header first if the file is new or empty); nothing if no rows.
+    Opened and closed per call, so a row never lands in a file that something else (a git checkout) has replaced."""
+    if not rows:
+        return
+    new = not os.path.exists(path) or os.path.getsize(path) == 0
+    with open(path, "a", newline="") as file:
+        writer = csv.DictWriter(file, columns)
+        if new:
+            writer.writeheader()
+        writer.writerows(rows)
 
 
 def read_rows(path: str) -> list[dict[str, str]]:
