@@ -169,7 +169,10 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     env_id = args.env or QUICK_LANEKEEP.env_id
     if env_id not in SCENARIOS:
-        make_safe_env(env_id)  # raises with the list of known ids
+        try:
+            make_safe_env(env_id).close()  # a mix id works; an unknown one raises with the list of known ids
+        except ValueError as error:
+            parser.error(f"--env: {error}")
     timesteps = args.timesteps
     if timesteps is None:
         timesteps = QUICK_LANEKEEP.total_timesteps if args.algo == "latent_swppo" else MODEL_FREE_TIMESTEPS
