@@ -2,7 +2,7 @@
 
 A policy that holds a speed needs feedback: its throttle must fall as the ego's speed rises past the desired speed.
 An actor whose throttle location is the same at every speed can only accelerate for ever or brake to a stop, which
-are the two ways the LaneKeep runs fail (``docs/latent_swppo.md``). This script measures the feedback of a saved
+are the two ways the LaneKeep runs fail (``docs/latent_swppo_results.md``). This script measures the feedback of a saved
 LatentSWPPO or LatentPPO model on states it did not choose: the scripted driver (``ScriptedDriver``) drives each
 evaluation seed's episode at ``--slow`` x its usual target speed for ``--phase-steps`` steps, then at ``--fast`` x
 (and the next seed the other way round), the model filters the frames with the actions the driver took, and at every

@@ -137,7 +137,7 @@ def test_max_std_caps_the_bounded_normal_std_and_survives_save_load(tmp_path):
 
 
 def test_defaults_are_the_chosen_schedule():
-    # the ablation's and the TrainMix runs' choice (docs/latent_swppo.md): bounded normal, per-minibatch advantages,
+    # the ablation's and the TrainMix runs' choice (docs/latent_swppo_results.md): bounded normal, per-minibatch advantages,
     # learning rate 1e-4, three world-model updates per actor update, 60 of them per 100 real steps, no entropy bonus
     model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, device="cpu")
     assert model.policy.action_dist_name == "bounded_normal" and model.advantage_scale == "minibatch"

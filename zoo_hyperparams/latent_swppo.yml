@@ -10,7 +10,7 @@
 # Safety parameters (barrier_coef, eta, alpha, unsafe_threshold) are the paper's defaults; --optimize never samples
 # them (sb3_latent_safe/zoo/samplers.py).
 #
-# Actor and schedule: LatentSWPPO's defaults, picked by the LaneKeep ablation and run on TrainMix (docs/latent_swppo.md):
+# Actor and schedule: LatentSWPPO's defaults, picked by the LaneKeep ablation and run on TrainMix (docs/latent_swppo_results.md):
 # the bounded normal actor (DreamerV3's), per-minibatch advantages, a slow critic, and one PPO minibatch of fresh
 # imagination per actor update (batch_size left to its default, every imagined step) at learning rate 1e-4, with the
 # Lagrange multiplier on the imagined cost at a cost rate of 0.02 per step (not in the paper; null turns it off).
@@ -49,7 +49,7 @@ default: &latent_cpu
     head_hidden_size: 64
     head_layers: 2
     learning_rate: 0.001
-    cost_pos_weight: 1.0  # 10 made the agents crawl (docs/latent_swppo.md, "Safety on LaneKeep")
+    cost_pos_weight: 1.0  # 10 made the agents crawl (docs/latent_swppo_results.md, "Safety on LaneKeep")
   policy_kwargs: "dict(net_arch=[64, 64])"
   barrier_kwargs:
     net_arch: [64, 64]

@@ -1,6 +1,6 @@
 """
 What a trained latent agent's world model believes about throttle and steering, and where its policy's mean sits: the
-diagnosis of the collapse quoted in docs/latent_swppo.md.
+diagnosis of the collapse quoted in docs/latent_swppo_results.md.
 
 From ``B x L`` posterior states of chunks sampled from the saved replay buffer, it imagines ``H`` steps under the
 policy and under the same policy with its throttle (action 0) or its steering (action 1) fixed, and prints the

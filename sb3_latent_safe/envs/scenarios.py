@@ -143,7 +143,7 @@ class SafeLaneKeepEnv(SafeDrivingMixin, AbstractEnv):
     The road alternates straight pieces and left/right arcs whose radii and angles are drawn from the seed. A
     straight run-off follows the last piece, beyond the route (which ends at node ``n8``): without it the road ended
     where the route does, so the last 38 m of every episode showed the road running out, a view seen once per
-    episode, and trained agents drifted off the lane there, 1-5 m before completing (docs/latent_swppo.md).
+    episode, and trained agents drifted off the lane there, 1-5 m before completing (docs/latent_swppo_results.md).
     """
 
     scenario_id = "SafeBEV-LaneKeep-v0"

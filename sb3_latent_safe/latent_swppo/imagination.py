@@ -8,7 +8,7 @@ compare what the model imagines with what really happened.
   real chunks, over the real steps each chunk holds after its start;
 - :func:`newest_rollout`: the last real steps of every env in the replay buffer (acted by the current policy);
 - :func:`action_statistics`: where the policy's locations sit, per action dimension, and how often its samples
-  reach a bound (the collapse of docs/latent_swppo.md: every sample clipped to full brake).
+  reach a bound (the collapse of docs/latent_swppo_results.md: every sample clipped to full brake).
 
 Timing, for one start state (real row ``t`` of a chunk; docs/design.md section 4's row convention)::
 

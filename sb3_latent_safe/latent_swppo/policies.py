@@ -12,7 +12,7 @@ The policy owns three parts, each with its own optimizer:
   std, clipped to the bounds in the env and the dynamics: the policy's own default, which checkpoints from before
   the option load as). A clipped Gaussian whose mean drifts past a bound gets no return signal back (every sample
   clips to the same action); in imagination it did (full brake, mean -4, after 9k TrainMix steps:
-  docs/latent_swppo.md). ``slow_critic=True`` adds a slowly updated copy of the critic (``slow_critic``), which
+  docs/latent_swppo_results.md). ``slow_critic=True`` adds a slowly updated copy of the critic (``slow_critic``), which
   LatentSWPPO uses for the imagined values (DreamerV2's target critic);
 - ``barrier`` (:class:`~sb3_latent_safe.common.barrier.BarrierNetwork`, ``barrier_optimizer``): ``B(z_t)``.
 

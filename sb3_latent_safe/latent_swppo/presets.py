@@ -21,7 +21,7 @@ Lagrangian at a cost rate of 0.02, and in training only the exploring start spee
 term (:attr:`Preset.train_env_config`; ``benchmarks/learning_curves.py`` takes the env parts as ``--env-config``
 and ``--train-env-config``, spelled out in the runs' commands). Its cost head is unweighted (``cost_pos_weight``
 1): at 10 the agents crawled or braked to a stop, on LaneKeep (3 of 4 seeds) and on TrainMix (seed 0, final return
-20.8 against 52.4 at 1; docs/latent_swppo.md, "Safety on LaneKeep"). Until 2026-12-18 it was 20 world-model updates
+20.8 against 52.4 at 1; docs/latent_swppo_results.md, "Safety on LaneKeep"). Until 2026-12-18 it was 20 world-model updates
 per 100 steps, each followed by an actor update, at learning rate 3e-5 with the percentile advantage scale, no
 Lagrangian, on the scenarios' own reward and starts without the speed channel: the runs in
 ``benchmarks/results/learning_curves_30k_cpw1/`` and older, and the configuration that the speed figures of

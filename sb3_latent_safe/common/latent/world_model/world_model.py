@@ -349,7 +349,7 @@ class LatentWorldModel(nn.Module):
         :param calibrated: undo ``cost_pos_weight``: a BCE whose positive term weighs ``w`` learns odds ``w`` times the
             true ones, so the head's logit minus ``log(w)`` is the logit of ``P(c_t = 1)``. ``False`` gives the head's
             own sigmoid, which is what this method returned before (the barrier's unsafe labels then marked
-            most states unsafe at ``w = 10``: docs/latent_swppo.md). With ``w = 1`` both are the same.
+            most states unsafe at ``w = 10``: docs/latent_swppo_results.md). With ``w = 1`` both are the same.
         :return: ``P(c_t = 1)``, ``(...)``
         """
         logits = self.cost_logits(features)
