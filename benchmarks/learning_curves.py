@@ -124,6 +124,8 @@ COLLAPSE_WINDOW = 1500
 EARLY_STEPS = 10_000
 #: the fraction of a curve (by env steps) whose mean is the "final" value
 FINAL_FRACTION = 0.1
+#: the width of the summary's per-scenario bins: wide enough to hold several episodes of each TrainMix scenario
+SCENARIO_BIN_STEPS = 5000
 
 
 def _json_object(values: list[str]) -> dict[str, Any]:
@@ -1061,6 +1063,63 @@ def scenario_lines(folder: str, env_id: str, data: dict[str, dict[int, dict[str,
     return lines
 
 
+def scenario_bins(episodes: list[dict[str, str]], bin_steps: int) -> dict[str, dict[int, float]]:
+    """Per scenario, the mean return of the episodes that ended in each bin of ``bin_steps`` env steps, keyed by the
+    bin's last env step (episodes at 1..5000 env steps fall in bin 5000)."""
+    returns: dict[str, dict[int, list[float]]] = {}
+    for e in episodes:
+        end = -(-int(e["env_steps"]) // bin_steps) * bin_steps
+        returns.setdefault(e["scenario"], {}).setdefault(end, []).append(float(e["return"]))
+    return {scenario: {end: float(np.mean(r)) for end, r in sorted(bins.items())} for scenario, bins in returns.items()}
+
+
+def scenario_progress_lines(
+    folder: str, env_id: str, data: dict[str, dict[int, dict[str, np.ndarray]]], bin_steps: int = SCENARIO_BIN_STEPS
+) -> list[str]:
+    """Markdown: per algorithm and scenario, the seed mean of each run's mean training return per bin of
+    ``bin_steps`` env steps (:func:`scenario_bins`), and the last bin over the best: a fall within one scenario,
+    which a mixed curve's window cannot tell from a change in the mix it drew. Only whole bins; empty when no run of
+    ``data`` has an episodes file."""
+    table: dict[tuple[str, str], dict[int, list[float]]] = {}
+    ends: set[int] = set()
+    for algo, by_seed in data.items():
+        for seed, curve in by_seed.items():
+            episodes = read_rows(episodes_csv(run_csv(folder, algo, env_id, seed)))
+            whole = int(curve["env_steps"][-1]) // bin_steps * bin_steps  # a bin the run has not finished is left out
+            for scenario, bins in scenario_bins(episodes, bin_steps).items():
+                for end, value in bins.items():
+                    if end <= whole:
+                        table.setdefault((algo, scenario), {}).setdefault(end, []).append(value)
+                        ends.add(end)
+    if not table:
+        return []
+    columns = sorted(ends)
+    lines = [
+        f"Per scenario, per {bin_steps}-step bin of env steps: mean training return of the episodes that ended in it "
+        "(runs/<run>.episodes.csv), mean over the seeds that had one there (their count in brackets where fewer "
+        "than all); last / best = the last bin's over the best bin's:",
+        "",
+        "| algo | scenario | "
+        + " | ".join(f"{end // 1000}k" if end % 1000 == 0 else str(end) for end in columns)
+        + " | last / best |",
+        "|---|---|" + "---|" * len(columns) + "---|",
+    ]
+    for (algo, scenario), bins in table.items():
+        n_seeds = len(data[algo])
+        cells, means = [], {}
+        for end in columns:
+            values = bins.get(end, [])
+            if values:
+                means[end] = float(np.mean(values))
+                cells.append(f"{means[end]:.1f}" + (f" ({len(values)})" if len(values) < n_seeds else ""))
+            else:
+                cells.append("-")
+        last, best = means[max(means)], max(means.values())
+        ratio = f"{last / best:.2f}" if best > 0 else "-"
+        lines.append(f"| {algo} | {scenario or '-'} | " + " | ".join(cells) + f" | {ratio} |")
+    return lines
+
+
 def summary(folder: str, env_id: str) -> str:
     """Markdown: per algorithm, final return / EpCost / CostRate (mean ± std over seeds), steps, wall time, steps/s,
     and the best and last evaluation returns."""
@@ -1121,6 +1180,9 @@ def summary(folder: str, env_id: str) -> str:
     per_scenario = scenario_lines(folder, env_id, data)
     if per_scenario:
         lines += ["", *per_scenario]
+    progress = scenario_progress_lines(folder, env_id, data)
+    if progress:
+        lines += ["", *progress]
     lines += ["", "Commands (per run, every session that trained it):", ""]
     for path in commands:
         with open(path) as file:

@@ -78,6 +78,60 @@ def test_stability_flags_a_final_below_the_fraction_of_the_best_trailing_window(
     assert early_spike["best"] == pytest.approx((500.0 + 3 * 100.0) / 4) and early_spike["best_at"] == 2000
 
 
+def test_scenario_bins_average_each_scenario_per_bin_of_env_steps():
+    episodes = [
+        {"env_steps": "500", "scenario": "A", "return": "10"},
+        {"env_steps": "5000", "scenario": "A", "return": "20"},  # the bin's last step belongs to it
+        {"env_steps": "5001", "scenario": "A", "return": "40"},
+        {"env_steps": "4000", "scenario": "B", "return": "7"},
+    ]
+    assert learning_curves.scenario_bins(episodes, 5000) == {"A": {5000: 15.0, 10000: 40.0}, "B": {5000: 7.0}}
+
+
+def test_scenario_progress_separates_a_fall_within_a_scenario_from_a_change_of_mix(tmp_path):
+    """Two runs whose mixed curves fall alike: in one the mix moves to the low-return scenario, in the other the
+    high-return scenario's return falls. Only the second shows a last / best below 1 in its scenario's row."""
+    folder = str(tmp_path)
+    os.makedirs(os.path.join(folder, "runs"))
+    bins = {  # per run, per 5k bin: (scenario, return) of its episodes
+        0: [[("high", 100.0), ("high", 100.0), ("low", 10.0)], [("high", 100.0), ("low", 10.0), ("low", 10.0)]],
+        1: [[("high", 100.0), ("high", 100.0), ("low", 10.0)], [("high", 40.0), ("high", 40.0), ("low", 10.0)]],
+    }
+    for seed, per_bin in bins.items():
+        rows, episodes = [], []
+        for b, bin_episodes in enumerate(per_bin):
+            end = 5000 * (b + 1)
+            episodes += [{"env_steps": end, "scenario": sc, "return": r} for sc, r in bin_episodes]
+            ret = np.mean([r for _, r in bin_episodes])
+            rows.append(
+                dict(
+                    algo="a",
+                    env=ENV,
+                    seed=seed,
+                    env_steps=end,
+                    wall_time_s=1.0,
+                    ep_return_mean=ret,
+                    ep_cost_mean=0.0,
+                    cost_rate=0.0,
+                )
+            )
+        path = learning_curves.run_csv(folder, "a", ENV, seed)
+        learning_curves.append_rows(path, learning_curves.COLUMNS, rows)
+        columns = ("env_steps", "scenario", "return")
+        learning_curves.append_rows(learning_curves.episodes_csv(path), columns, episodes)
+    data = learning_curves.curves(learning_curves.all_rows(folder), ENV)
+    assert data["a"][0]["ep_return_mean"][-1] == pytest.approx(40.0)  # both mixed curves fall from 70 to 40
+    assert data["a"][1]["ep_return_mean"][-1] == pytest.approx(30.0)
+    lines = learning_curves.scenario_progress_lines(folder, ENV, data)
+    rows = {line.split("|")[2].strip(): [c.strip() for c in line.split("|")[3:-1]] for line in lines[4:]}
+    assert rows == {"high": ["100.0", "70.0", "0.70"], "low": ["10.0", "10.0", "1.00"]}
+    # one seed alone: the seed count is shown where fewer seeds than the algorithm's have episodes in a bin
+    one = {"a": {0: data["a"][0], 1: data["a"][1]}}
+    os.remove(learning_curves.episodes_csv(learning_curves.run_csv(folder, "a", ENV, 1)))
+    lines = learning_curves.scenario_progress_lines(folder, ENV, one)
+    assert "| a | high | 100.0 (1) | 100.0 (1) | 1.00 |" in lines
+
+
 # ----- evaluation (best model) and per-update diagnostics, on tiny runs ------------------------------------------
 
 TINY_LATENT = tiny_latent()
