@@ -128,6 +128,39 @@ def test_pruned_neighbour_search_equals_highway_env(env_id, monkeypatch):
     env.close()
 
 
+def test_pruned_neighbour_search_keeps_ties_and_lane_bounds():
+    """Road users tied in s, or exactly on a bound of ``on_lane(margin=1)``, where a vectorised coordinate that is
+    one bit off would pick another neighbour: the answer stays highway-env's."""
+    env = _scene("SafeBEV-Highway-v0", 2, 10)
+    road = env.unwrapped.road
+    assert len(road.vehicles) + len(road.objects) >= traffic_control._NEIGHBOUR_MIN_USERS  # the pruned path
+    ego = road.vehicles[0]
+    lane = road.network.get_lane(ego.lane_index)
+    s, _ = lane.local_coordinates(ego.position)
+    others = [v for v in road.vehicles[1:] if v.lane_index[:2] == ego.lane_index[:2]]
+    assert len(others) >= 6
+    placements = [
+        (s + 12.0, 0.0),  # two users tied ahead: the last in order is the front neighbour
+        (s + 12.0, 0.5),
+        (s - 9.0, -0.5),  # two tied behind: the first in order is the rear neighbour
+        (s - 9.0, 0.0),
+        (s + 7.0, lane.width / 2 + 1.0),  # exactly on the lateral bound (inside) and just beyond it
+        (s + 5.0, np.nextafter(lane.width / 2 + 1.0, np.inf)),
+    ]
+    for vehicle, (longitudinal, lateral) in zip(others, placements):
+        vehicle.position = lane.position(longitudinal, lateral)
+    checked = 0
+    for vehicle in road.vehicles:
+        for lane_index in [vehicle.lane_index, *road.network.side_lanes(vehicle.lane_index)]:
+            for connected in (False, True):
+                road.neighbour_vehicles_connected_lanes = connected
+                assert road.neighbour_vehicles(vehicle, lane_index) == Road.neighbour_vehicles(road, vehicle, lane_index)
+                checked += 1
+    front, rear = road.neighbour_vehicles(ego, ego.lane_index)
+    assert checked > 0 and front is not None and rear is not None
+    env.close()
+
+
 def test_pruned_priority_rules_equal_highway_env():
     """Same conflicts on every pair of a busy intersection, and the same yielding after enforcing the rules."""
     env = _scene("SafeBEV-Intersection-v0", 3, 40)
@@ -150,6 +183,7 @@ def test_pruned_priority_rules_equal_highway_env():
     plain.__class__ = RegulatedRoad
     pruned.enforce_road_rules()
     plain.enforce_road_rules()
+
     def state(road):
         return [(getattr(v, "is_yielding", False), getattr(v, "target_speed", None)) for v in road.vehicles]
 
@@ -174,8 +208,10 @@ def test_pruned_collision_loop_equals_highway_env(env_id, monkeypatch):
     plain.step(0.1)
 
     def state(road):
-        return [(u.crashed, tuple(np.asarray(u.impact).tolist()) if u.impact is not None else None, u.hit)
-                for u in road.vehicles + road.objects]
+        return [
+            (u.crashed, tuple(np.asarray(u.impact).tolist()) if u.impact is not None else None, u.hit)
+            for u in road.vehicles + road.objects
+        ]
 
     assert state(pruned) == state(plain)
     assert any(u.crashed for u in pruned.vehicles) and ego in pruned.vehicles

@@ -302,7 +302,8 @@ class SignalController:
                 stop = state != LIGHT_GREEN and (light.marker is not None or not _committed_vehicle(road, light))
                 if stop and light.marker is None:
                     light.marker = StopLineMarker(
-                        road, light.lane.position(light.s_stop + StopLineMarker.LENGTH / 2, 0.0),
+                        road,
+                        light.lane.position(light.s_stop + StopLineMarker.LENGTH / 2, 0.0),
                         light.lane.heading_at(light.s_stop),
                     )
                     road.objects.append(light.marker)
@@ -375,6 +376,7 @@ class Crosswalk:
 
 
 _NEIGHBOUR_MIN_USERS = 12  # below this many road users the plain loops are cheaper than the prefilters (measured)
+_COORDINATE_SLACK = 1e-6  # metres: far above the last-bit difference of a vectorised lane coordinate
 
 
 class _PrunedRoadMixin(Road):
@@ -382,7 +384,9 @@ class _PrunedRoadMixin(Road):
 
     - ``neighbour_vehicles``: for straight search lanes, every road user's lane coordinates are computed at once (once
       per lane while the road acts, when nobody moves) and the users clearly off the lane (beyond ``on_lane``'s bounds
-      by a margin) are skipped; the others go through highway-env's own test, in the same order.
+      by a margin) are skipped; the others go through highway-env's own test, in the same order. Where every searched
+      lane is straight, only the users whose coordinates put them at (or near) the nearest ``s`` ahead and behind go
+      through that test (``_nearest_on_straight_lanes``).
     - ``step``: the collision loop skips the pairs whose distance, computed for all pairs at once, clearly exceeds
       ``_is_colliding``'s spherical pre-check (which would return "no collision" for them, and ``handle_collisions``
       then does nothing); the other pairs are handled by highway-env, in the same order.
@@ -428,12 +432,17 @@ class _PrunedRoadMixin(Road):
                     previous_lane = previous[_id] if _id < len(previous) else previous[0]
                     searched.append((previous_lane, -previous_lane.length))
         users = self._act_users if self._act_users is not None else self.vehicles + self.objects
-        maybe = self._maybe_on_lanes(users, [search_lane for search_lane, _ in searched])
-        if maybe is not None:
-            keep = np.flatnonzero(maybe.any(axis=0)).tolist()
+        search_lanes = [search_lane for search_lane, _ in searched]
+        keep = self._nearest_on_straight_lanes(vehicle, users, searched, s)
+        if keep is not None:
             candidates = [(u, users[u]) for u in keep]
+            maybe = None
         else:
-            candidates = list(enumerate(users))
+            maybe = self._maybe_on_lanes(users, search_lanes)
+            if maybe is not None:
+                candidates = [(u, users[u]) for u in np.flatnonzero(maybe.any(axis=0)).tolist()]
+            else:
+                candidates = list(enumerate(users))
         s_front = s_rear = None
         v_front = v_rear = None
         for u, user in candidates:
@@ -453,19 +462,21 @@ class _PrunedRoadMixin(Road):
                 break
         return v_front, v_rear
 
-    # While the road acts, no road user moves: the users' positions and their masks per lane are computed once.
+    # While the road acts, no road user moves: the users' positions, their masks and coordinates per lane are computed
+    # once.
     _act_users: list | None = None
     _act_positions: np.ndarray | None = None
     _act_masks: dict | None = None
+    _act_coordinates: dict | None = None
 
     def act(self) -> None:
         self._act_users = self.vehicles + self.objects
         self._act_positions = _positions(self._act_users)
-        self._act_masks = {}
+        self._act_masks, self._act_coordinates = {}, {}
         try:
             super().act()  # type: ignore[misc]
         finally:
-            self._act_users = self._act_positions = self._act_masks = None
+            self._act_users = self._act_positions = self._act_masks = self._act_coordinates = None
 
     def _maybe_on_lanes(self, users: list, lanes: list[AbstractLane]) -> np.ndarray | None:
         """(lanes, users): False where a user is certainly not ``on_lane(margin=1)`` of a straight lane; None: no
@@ -485,6 +496,60 @@ class _PrunedRoadMixin(Road):
                     self._act_masks[id(lane)] = cached
             maybe[k] = cached[1]
         return maybe
+
+    def _nearest_on_straight_lanes(self, vehicle, users: list, searched: list, s: float) -> list[int] | None:
+        """The users (indices, in order) that can be ``neighbour_vehicles``' answer, when every searched lane is straight.
+
+        Every user's lane coordinates are computed at once (``delta @ direction``, which may differ from highway-env's
+        ``np.dot`` in the last bit, hence the slack). A user belongs to the first searched lane whose ``on_lane(margin=1)``
+        bounds it is not certainly outside; if it is not certainly inside them either, the exact test decides. The front
+        neighbour is the last user in order at the smallest ``s_v >= s``, the rear one the first at the largest
+        ``s_v < s``, so only the users within twice the slack of those extremes can be either: the exact loop runs on
+        them and on the uncertain ones, in the same order, and finds what it would find on every user.
+        None: too few users or a curved lane (the caller's other paths)."""
+        if len(users) < _NEIGHBOUR_MIN_USERS or any(type(lane) is not StraightLane for lane, _ in searched):
+            return None
+        lanes = [(self._lane_coordinates(users, lane), offset) for lane, offset in searched]
+        slack = _COORDINATE_SLACK
+        uncertain: list[int] = []
+        assigned: list[tuple[int, float]] = []
+        for u, user in enumerate(users):
+            if user is vehicle or isinstance(user, Landmark):
+                continue
+            for (longitudinal, off, on), offset in lanes:
+                if off[u]:
+                    continue
+                if on[u]:
+                    assigned.append((u, longitudinal[u] + offset))
+                else:
+                    uncertain.append(u)
+                break
+        nearest_ahead = min((s_v for _, s_v in assigned if s_v >= s + slack), default=np.inf)
+        nearest_behind = max((s_v for _, s_v in assigned if s_v < s - slack), default=-np.inf)
+        keep = set(uncertain)
+        for u, s_v in assigned:
+            if s - slack <= s_v <= nearest_ahead + 2 * slack or nearest_behind - 2 * slack <= s_v < s + slack:
+                keep.add(u)
+        return sorted(keep)
+
+    def _lane_coordinates(self, users: list, lane: StraightLane) -> tuple[list, list, list]:
+        """Every user's longitudinal coordinate on a straight lane, and whether it is certainly outside / inside the
+        bounds of ``on_lane(margin=1)`` (by ``_COORDINATE_SLACK``), as lists; cached while the road acts."""
+        acting = self._act_coordinates is not None
+        cached = self._act_coordinates.get(id(lane)) if acting else None
+        if cached is not None:
+            return cached[1]
+        positions = self._act_positions if acting else _positions(users)
+        delta = positions - lane.start
+        longitudinal, lateral = delta @ lane.direction, np.abs(delta @ lane.direction_lateral)
+        slack, half_width = _COORDINATE_SLACK, lane.width / 2 + 1.0
+        low, high = -lane.VEHICLE_LENGTH, lane.length + lane.VEHICLE_LENGTH
+        off = (lateral > half_width + slack) | (longitudinal < low - slack) | (longitudinal > high + slack)
+        on = (lateral < half_width - slack) & (longitudinal > low + slack) & (longitudinal < high - slack)
+        result = (longitudinal.tolist(), off.tolist(), on.tolist())
+        if acting:
+            self._act_coordinates[id(lane)] = (lane, result)  # the lane is held so that its id is not reused
+        return result
 
 
 def _positions(users: list) -> np.ndarray:
