@@ -468,15 +468,24 @@ class _PrunedRoadMixin(Road):
     _act_positions: np.ndarray | None = None
     _act_masks: dict | None = None
     _act_coordinates: dict | None = None
+    _act_landmarks: list[bool] | None = None
 
     def act(self) -> None:
         self._act_users = self.vehicles + self.objects
         self._act_positions = _positions(self._act_users)
         self._act_masks, self._act_coordinates = {}, {}
+        self._act_landmarks = [isinstance(user, Landmark) for user in self._act_users]
         try:
             super().act()  # type: ignore[misc]
         finally:
             self._act_users = self._act_positions = self._act_masks = self._act_coordinates = None
+            self._act_landmarks = None
+
+    def _landmarks(self, users: list) -> list[bool]:
+        # isinstance against highway-env's abstract RoadObject classes costs about a microsecond a call
+        if self._act_landmarks is not None:
+            return self._act_landmarks
+        return [isinstance(user, Landmark) for user in users]
 
     def _maybe_on_lanes(self, users: list, lanes: list[AbstractLane]) -> np.ndarray | None:
         """(lanes, users): False where a user is certainly not ``on_lane(margin=1)`` of a straight lane; None: no
@@ -513,8 +522,9 @@ class _PrunedRoadMixin(Road):
         slack = _COORDINATE_SLACK
         uncertain: list[int] = []
         assigned: list[tuple[int, float]] = []
+        landmarks = self._landmarks(users)
         for u, user in enumerate(users):
-            if user is vehicle or isinstance(user, Landmark):
+            if user is vehicle or landmarks[u]:
                 continue
             for (longitudinal, off, on), offset in lanes:
                 if off[u]:
