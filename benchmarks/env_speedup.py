@@ -82,8 +82,8 @@ def main(argv: list[str] | None = None) -> None:
         f"--steps {args.steps} --rounds {args.rounds}`",
         "",
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {sys.version.split()[0]}; "
-        f"load average at the start {load} (two training runs were using both cores: read steps/s as noisy, "
-        "the ratios of interleaved runs as the result).",
+        f"load average at the start {load} (read single steps/s as noisy on a shared "
+        "machine, the ratios of interleaved runs as the result).",
         "",
         "| scenario | sim steps/s ref | sim steps/s new | sim new/ref | full steps/s ref | full steps/s new | full new/ref "
         "| full - sim ms ref | full - sim ms new |",
