@@ -432,21 +432,21 @@ class _PrunedRoadMixin(Road):
                     previous_lane = previous[_id] if _id < len(previous) else previous[0]
                     searched.append((previous_lane, -previous_lane.length))
         users = self._act_users if self._act_users is not None else self.vehicles + self.objects
-        search_lanes = [search_lane for search_lane, _ in searched]
         keep = self._nearest_on_straight_lanes(vehicle, users, searched, s)
         if keep is not None:
             candidates = [(u, users[u]) for u in keep]
             maybe = None
         else:
-            maybe = self._maybe_on_lanes(users, search_lanes)
+            maybe = self._maybe_on_lanes(users, [search_lane for search_lane, _ in searched])
             if maybe is not None:
                 candidates = [(u, users[u]) for u in np.flatnonzero(maybe.any(axis=0)).tolist()]
             else:
                 candidates = list(enumerate(users))
         s_front = s_rear = None
         v_front = v_rear = None
+        landmarks = self._act_landmarks  # while the road acts; else the isinstance test, only on the candidates
         for u, user in candidates:
-            if user is vehicle or isinstance(user, Landmark):
+            if user is vehicle or (landmarks[u] if landmarks is not None else isinstance(user, Landmark)):
                 continue
             for k, (search_lane, offset) in enumerate(searched):
                 if maybe is not None and not maybe[k, u]:
