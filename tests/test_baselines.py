@@ -308,10 +308,13 @@ def test_beta_log_prob_is_the_rescaled_density():
     u = th.tensor([0.6, 0.25])
     expected = th.distributions.Beta(alpha, beta).log_prob(u).sum() - np.log(2.0) - np.log(4.0)
     assert dist.log_prob(actions).item() == pytest.approx(expected.item(), rel=1e-5)
-    # the density integrates to 1 over the box (midpoint rule on a grid)
-    grid = th.linspace(0.0005, 0.9995, 1000)
-    density_u = th.distributions.Beta(alpha[0], beta[0]).log_prob(grid).exp().mean()
-    assert density_u.item() == pytest.approx(1.0, abs=1e-2)
+    # the distribution's own density integrates to 1 over the box [-1, 1] x [0, 4] (midpoint rule, 400 x 400 cells)
+    n = 400
+    centres = (th.arange(n) + 0.5) / n
+    x, y = th.meshgrid(-1.0 + 2.0 * centres, 4.0 * centres, indexing="ij")
+    dist.proba_distribution(th.tensor([[0.3, -0.2, 1.0, 0.5]]).expand(n * n, 4))
+    density = dist.log_prob(th.stack([x.reshape(-1), y.reshape(-1)], dim=1)).exp()
+    assert (density.mean() * 2.0 * 4.0).item() == pytest.approx(1.0, abs=1e-2)
 
 
 def test_roach_policy_acts_inside_the_bounds_without_log_std():

@@ -436,8 +436,7 @@ def test_diagnostics_csv_has_one_row_per_update_new_keys_and_resume(tmp_path, mo
 
 def test_diagnostics_of_the_real_latent_swppo(tmp_path):
     args = tiny_args(tmp_path, "latent_swppo", total=128, eval_every=0)
-    if not isinstance(getattr(learning_curves.make_model("latent_swppo", args, 0), "train_diagnostics", None), dict):
-        pytest.skip("this LatentSWPPO has no train_diagnostics yet")
+    assert isinstance(learning_curves.make_model("latent_swppo", args, 0).train_diagnostics, dict)
     learning_curves.run(args)
     rows = read_csv(learning_curves.diagnostics_csv(run_files(args, "latent_swppo")[0]))
     assert [(r["env_steps"], r["n_updates"]) for r in rows] == [("64", "2"), ("128", "4")]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-import time
+import tracemalloc
 
 import numpy as np
 import pytest
@@ -233,11 +233,15 @@ def test_moving_ego_matches_a_fresh_rasteriser():
 def test_long_diagonal_highway_is_cheap_and_renders_at_its_far_end():
     lanes = highway(n_lanes=4, length=10_000.0, theta=math.pi / 4)
     bev = semantic()
-    start = time.perf_counter()
-    bev.set_static_map(lanes, [(lanes[1], 0.0, 10_000.0)])
-    far = rotation(math.pi / 4) @ np.array([9_500.0, 4.0])
-    img = bev.render(far, math.pi / 4, 5.0, 2.0)
-    assert time.perf_counter() - start < 5.0  # a dense 25k x 25k raster would take far longer (and 600 MB)
+    tracemalloc.start()  # numpy reports its buffers to tracemalloc
+    try:
+        bev.set_static_map(lanes, [(lanes[1], 0.0, 10_000.0)])
+        far = rotation(math.pi / 4) @ np.array([9_500.0, 4.0])
+        img = bev.render(far, math.pi / 4, 5.0, 2.0)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 50e6, f"peak {peak / 1e6:.0f} MB"  # a dense 25k x 25k raster of the extent would be about 600 MB
     assert img[:, 25:39, LAYER["drivable"]].all()
     assert img[:, 31:33, LAYER["route"]].all()
 

@@ -193,8 +193,12 @@ def test_percentile_scale_divides_the_advantages_and_survives_save_load(tmp_path
     model.learn(192)
     low, high = model._return_percentiles
     assert high > low  # the EMA moved
-    returns = model.imagination_buffer.returns
-    assert low < float(np.percentile(returns, 50)) + abs(high) + 1.0  # sanity: the EMAs live near the returns
+    # one more update moves each EMA a RETURN_SCALE_RATE share of the way to the buffer's 5th / 95th percentile
+    p5, p95 = np.percentile(model.imagination_buffer.returns, (5.0, 95.0))
+    rate = model.RETURN_SCALE_RATE
+    scale = model._update_return_scale()
+    assert model._return_percentiles == pytest.approx((low + rate * (p5 - low), high + rate * (p95 - high)), rel=1e-9)
+    assert scale == pytest.approx(model._return_percentiles[1] - model._return_percentiles[0], rel=1e-12)
     model.save(tmp_path / "m.zip")
     loaded = LatentSWPPO.load(tmp_path / "m.zip", device="cpu")
     assert loaded._return_percentiles == model._return_percentiles

@@ -68,10 +68,11 @@ def test_priced_reward_reaches_the_imagination_buffer_and_only_there():
 
 def test_without_a_limit_the_multiplier_stays_off_and_unlogged():
     model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, **TINY)
-    model.replay_buffer.costs[:] = 1.0  # even at a cost on every step
     model.learn(ONE_UPDATE)
     assert model.cost_rate_limit is None and model.lagrange_multiplier == 0.0
     assert "safety/lagrange_multiplier" not in model.train_diagnostics
+    _set_newest_costs(model, np.ones(TINY["n_steps"]))  # even with a cost on every step of the newest rollout
+    assert model._update_lagrange_multiplier() == {} and model.lagrange_multiplier == 0.0
     limited = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, cost_rate_limit=0.0, **TINY)
     limited.learn(ONE_UPDATE)
     assert limited.train_diagnostics["safety/lagrange_multiplier"] == limited.lagrange_multiplier

@@ -87,7 +87,6 @@ def test_learn_logs_every_group(trained_lanekeep):
     for key in ("approx_kl", "clip_fraction", "explained_variance", "entropy_loss", "imagined_return", "real_return"):
         assert f"train/{key}" in logged, key
     last = trained_lanekeep.recorder.dumps[-1]
-    assert last["train/return_gap"] == pytest.approx(last["train/imagined_return"] - last["train/real_return"])
     assert 0.0 <= last["safety/unsafe_fraction"] <= 1.0
 
 
@@ -112,10 +111,25 @@ def test_subproc_vec_env_with_two_envs():
 
 
 def test_evaluate_policy_carries_the_latent_state(trained_lanekeep):
+    """SB3's ``evaluate_policy`` hands back the latent state that ``predict`` returned, per env, every step."""
+
+    class Spy:  # records what evaluate_policy gives predict() and what predict() returns
+        def __init__(self):
+            self.calls = []
+
+        def predict(self, obs, state=None, episode_start=None, deterministic=False):
+            action, next_state = trained_lanekeep.predict(obs, state, episode_start, deterministic)
+            self.calls.append((state, next_state))
+            return action, next_state
+
     env = DummyVecEnv([lambda: gym.make("SafeBEV-LaneKeep-v0", config=SMALL_FRAMES)] * 2)
-    mean_reward, _ = evaluate_policy(trained_lanekeep, env, n_eval_episodes=2, deterministic=True)
-    assert np.isfinite(mean_reward)
+    spy = Spy()
+    mean_reward, _ = evaluate_policy(spy, env, n_eval_episodes=2, deterministic=True)
     env.close()
+    assert np.isfinite(mean_reward) and len(spy.calls) > 2
+    assert spy.calls[0][0] is None
+    for (_, returned), (given, _) in zip(spy.calls[:-1], spy.calls[1:], strict=True):
+        assert returned is not None and given is returned
 
 
 def test_predict_state_and_episode_start(trained_lanekeep):

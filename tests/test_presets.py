@@ -1,5 +1,6 @@
 """The named LatentSWPPO presets: fresh copies per model, and the quick LaneKeep preset is the ablation's chosen row."""
 
+import importlib
 import os
 import pathlib
 import shlex
@@ -45,7 +46,7 @@ def test_training_only_keys_reach_the_training_env_and_not_the_evaluation():
 def test_quick_lanekeep_is_the_ablation_row_it_came_from(monkeypatch):
     monkeypatch.syspath_prepend(BENCHMARKS)
     monkeypatch.setattr(sys, "argv", ["ablation.py"])
-    ablation = pytest.importorskip("ablation")
+    ablation = importlib.import_module("ablation")
     name = "s0.4_lr1e-4_minibatch_disc_spd_wm3_vstart_lag0.02"
     row = {**ablation.BASE, **ablation.row_overrides(name)}
     # the row spells one minibatch of all imagined states as its size, the preset as None (the whole batch)
@@ -68,7 +69,7 @@ def test_quick_lanekeep_is_the_ablation_row_it_came_from(monkeypatch):
 
 def test_disc_rows_change_the_env_and_nothing_else(monkeypatch):
     monkeypatch.syspath_prepend(BENCHMARKS)
-    ablation = pytest.importorskip("ablation")
+    ablation = importlib.import_module("ablation")
     assert ablation.row_env_config("s0.4_lr3e-5") == {}
     assert ablation.row_env_config("s0.4_lr3e-5_disc") == {"reward_completion_discount": 0.99}
     assert ablation.row_overrides("s0.4_lr3e-5_disc") == ablation.row_overrides("s0.4_lr3e-5")
@@ -79,7 +80,7 @@ def test_disc_rows_change_the_env_and_nothing_else(monkeypatch):
 
 def test_spd_rows_add_the_speed_channel_to_training_and_evaluation(monkeypatch):
     monkeypatch.syspath_prepend(BENCHMARKS)
-    ablation = pytest.importorskip("ablation")
+    ablation = importlib.import_module("ablation")
     assert ablation.row_overrides("s0.4_lr3e-5_disc_spd") == ablation.row_overrides("s0.4_lr3e-5")
     assert ablation.row_env_config("s0.4_lr3e-5_disc_spd") == {"bev_speed_channel": True, "reward_completion_discount": 0.99}
     # the evaluation env gets the observation keys only: it is scored on the default reward
@@ -99,7 +100,7 @@ def test_spd_rows_add_the_speed_channel_to_training_and_evaluation(monkeypatch):
 
 def test_wm_rows_multiply_the_world_model_updates_and_keep_the_actor_steps(monkeypatch):
     monkeypatch.syspath_prepend(BENCHMARKS)
-    ablation = pytest.importorskip("ablation")
+    ablation = importlib.import_module("ablation")
     base, wm3 = ablation.row_overrides("s0.4_lr3e-5"), ablation.row_overrides("s0.4_lr3e-5_disc_spd_wm3")
     assert (base.get("collect_interval", ablation.BASE["collect_interval"]), base["policy_update_interval"]) == (40, 1)
     assert (wm3["collect_interval"], wm3["policy_update_interval"]) == (120, 3)
@@ -116,7 +117,7 @@ def test_wm_rows_multiply_the_world_model_updates_and_keep_the_actor_steps(monke
 
 def test_alpha_rows_set_the_class_k_slope_and_refuse_values_outside_its_range(monkeypatch):
     monkeypatch.syspath_prepend(BENCHMARKS)
-    ablation = pytest.importorskip("ablation")
+    ablation = importlib.import_module("ablation")
     base = ablation.row_overrides("s0.4_lr3e-5_disc_spd_wm3")
     row = ablation.row_overrides("s0.4_lr3e-5_disc_spd_wm3_alpha0.5")
     assert row == {**base, "alpha": 0.5}
@@ -128,7 +129,7 @@ def test_alpha_rows_set_the_class_k_slope_and_refuse_values_outside_its_range(mo
 
 def test_symlog_rows_change_the_reward_head_alone_and_combine_with_cpw(monkeypatch):
     monkeypatch.syspath_prepend(BENCHMARKS)
-    ablation = pytest.importorskip("ablation")
+    ablation = importlib.import_module("ablation")
     base = ablation.row_overrides("s0.4_lr3e-5_minibatch_disc_spd_wm3_alpha1")
     row = ablation.row_overrides("s0.4_lr3e-5_minibatch_disc_spd_wm3_alpha1_symlog")
     assert "world_model_kwargs" not in base  # the row runs on BASE's world model
@@ -140,7 +141,7 @@ def test_symlog_rows_change_the_reward_head_alone_and_combine_with_cpw(monkeypat
 
 def test_vstart_rows_vary_the_training_start_speed_only(monkeypatch):
     monkeypatch.syspath_prepend(BENCHMARKS)
-    ablation = pytest.importorskip("ablation")
+    ablation = importlib.import_module("ablation")
     row = "s0.4_lr3e-5_minibatch_disc_spd_wm3_vstart"
     assert ablation.row_overrides(row) == ablation.row_overrides("s0.4_lr3e-5_minibatch_disc_spd_wm3")
     assert ablation.row_env_config(row) == {
@@ -158,7 +159,7 @@ def test_vstart_rows_vary_the_training_start_speed_only(monkeypatch):
 
 def test_dyn_rows_set_the_dynamics_gradient_only(monkeypatch):
     monkeypatch.syspath_prepend(BENCHMARKS)
-    ablation = pytest.importorskip("ablation")
+    ablation = importlib.import_module("ablation")
     base = ablation.row_overrides("s0.4_lr3e-5_disc_spd")
     assert ablation.row_overrides("s0.4_lr3e-5_disc_spd_dyn1") == {**base, "dynamics_coef": 1.0}
     assert ablation.row_env_config("s0.4_lr3e-5_disc_spd_dyn1") == ablation.row_env_config("s0.4_lr3e-5_disc_spd")
@@ -166,7 +167,7 @@ def test_dyn_rows_set_the_dynamics_gradient_only(monkeypatch):
 
 def test_maxstd_rows_cap_the_actor_std_and_change_nothing_else(monkeypatch):
     monkeypatch.syspath_prepend(BENCHMARKS)
-    ablation = pytest.importorskip("ablation")
+    ablation = importlib.import_module("ablation")
     base = ablation.row_overrides("s0.4_lr3e-5_minibatch_disc_spd_time_wm3")
     row = ablation.row_overrides("s0.4_lr3e-5_minibatch_disc_spd_time_wm3_maxstd0.5")
     assert "max_std" not in base["policy_kwargs"]
@@ -177,7 +178,7 @@ def test_maxstd_rows_cap_the_actor_std_and_change_nothing_else(monkeypatch):
 def test_trainmix_benchmark_preset_builds_the_benchmark_model(monkeypatch):
     monkeypatch.syspath_prepend(BENCHMARKS)
     monkeypatch.setattr(sys, "argv", ["learning_curves.py"])
-    learning_curves = pytest.importorskip("learning_curves")
+    learning_curves = importlib.import_module("learning_curves")
     assert learning_curves.parse_args([]).latent_kwargs == TRAINMIX_BENCHMARK.kwargs()
     env = gym.make(TRAINMIX_BENCHMARK.env_id, **TRAINMIX_BENCHMARK.env_kwargs())
     model = LatentSWPPO("BEVPolicy", env, device="cpu", **TRAINMIX_BENCHMARK.kwargs())
@@ -193,7 +194,7 @@ def test_trainmix_benchmark_preset_is_what_the_committed_trainmix_runs_trained_w
     # each run's commands.txt holds the command line of every session that trained it
     monkeypatch.syspath_prepend(BENCHMARKS)
     monkeypatch.setattr(sys, "argv", ["learning_curves.py"])
-    learning_curves = pytest.importorskip("learning_curves")
+    learning_curves = importlib.import_module("learning_curves")
     runs = pathlib.Path(BENCHMARKS) / "results" / "learning_curves_30k_lag" / "runs"
     commands = sorted(runs.glob("latent_swppo_*.commands.txt"))
     assert commands
@@ -210,5 +211,5 @@ def test_world_model_speed_benchmark_times_the_preset_world_model(monkeypatch):
     # benchmarks/world_model_speed.py keeps a copy (its base worktree may predate the preset): the copy must not drift
     monkeypatch.syspath_prepend(BENCHMARKS)
     monkeypatch.setattr(sys, "argv", ["world_model_speed.py"])
-    world_model_speed = pytest.importorskip("world_model_speed")
+    world_model_speed = importlib.import_module("world_model_speed")
     assert TRAINMIX_BENCHMARK.kwargs()["world_model_kwargs"] == world_model_speed.BENCHMARK_WORLD_MODEL

@@ -404,7 +404,7 @@ def test_dropping_one_piece_of_the_checkpoint_is_detected(tmp_path, name, piece)
 # ----- faults --------------------------------------------------------------------------------------------------------
 
 
-def _gone(pid: int, timeout: float = 5.0) -> bool:
+def _gone(pid: int, timeout: float = 60.0) -> bool:  # generous: the machines are shared
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         try:

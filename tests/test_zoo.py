@@ -33,8 +33,7 @@ ZOO_KEYS = {"n_timesteps", "n_envs", "frame_stack", "env_wrapper", "callback", "
 
 
 def need(name: str):
-    if name not in ALGORITHMS:
-        pytest.skip(f"{name!r} is not in sb3_latent_safe.algorithms.ALGORITHMS yet (its algorithm has not landed)")
+    assert name in ALGORITHMS, f"{name!r} is missing from sb3_latent_safe.algorithms.ALGORITHMS"
     return ALGORITHMS[name]
 
 

@@ -48,8 +48,7 @@ def tiny(algo: str) -> list[str]:
 
 
 def need(name: str) -> None:
-    if name not in ALGORITHMS:
-        pytest.skip(f"{name!r} is not in sb3_latent_safe.algorithms.ALGORITHMS yet (its algorithm has not landed)")
+    assert name in ALGORITHMS, f"{name!r} is missing from sb3_latent_safe.algorithms.ALGORITHMS"
 
 
 def zoo(script: str, *args: str, cwd: Path, timeout: int = 300, check: bool = True) -> str:
