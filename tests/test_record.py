@@ -1,5 +1,6 @@
 """``sb3_latent_safe.record``: the model driver carries a latent agent's state; a blank debug view is reported."""
 
+import importlib.util
 import warnings
 
 import gymnasium as gym
@@ -12,7 +13,10 @@ import sb3_latent_safe  # noqa: F401  (registers the ids)
 from sb3_latent_safe import LatentSWPPO
 from sb3_latent_safe.record import ModelDriver, record_episode
 
-pytest.importorskip("imageio", reason="record writes videos with imageio (pip install -e '.[video]')")
+#: the two GIF tests write videos with imageio; the model-driver test does not need it
+needs_imageio = pytest.mark.skipif(
+    importlib.util.find_spec("imageio") is None, reason="record writes videos with imageio (pip install -e '.[video]')"
+)
 
 
 class PaintedEnv(gym.Env):
@@ -45,12 +49,14 @@ def zero_action(obs):
     return np.zeros(2, np.float32)
 
 
+@needs_imageio
 def test_blank_debug_view_warns(tmp_path):
     with pytest.warns(RuntimeWarning, match="debug view .* is blank .*SDL_VIDEODRIVER"):
         summary = record_episode(PaintedEnv(blank=True), zero_action, str(tmp_path / "blank.gif"))
     assert summary["debug_view_blank"] and summary["frames"] == 6
 
 
+@needs_imageio
 def test_drawn_debug_view_does_not_warn(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")

@@ -245,10 +245,13 @@ def test_device_argument():
     model = LatentWorldModel(obs_space(), ACT_SPACE, device="cpu", **SMALL)
     assert model.device == th.device("cpu")
     assert model.rssm.initial(1).belief.device == th.device("cpu")
-    if th.cuda.is_available():
-        cuda = LatentWorldModel(obs_space(), ACT_SPACE, device="cuda", **SMALL)
-        batch = SequenceBatch(*(x.cuda() for x in random_batch(2, 3)))
-        assert th.isfinite(cuda.loss(batch)[0])
+
+
+@pytest.mark.skipif(not th.cuda.is_available(), reason="needs CUDA")
+def test_loss_on_cuda():
+    cuda = LatentWorldModel(obs_space(), ACT_SPACE, device="cuda", **SMALL)
+    batch = SequenceBatch(*(x.cuda() for x in random_batch(2, 3)))
+    assert th.isfinite(cuda.loss(batch)[0])
 
 
 def test_balanced_reconstruction_weighs_small_objects():
@@ -370,17 +373,9 @@ def test_cost_head_fires_at_the_step_it_belongs_to(one_thread):
     assert auc[0] > 0.95 and auc[-1] < 0.7 and auc[1] < 0.7, auc
 
 
-def _safebev_registered() -> bool:
-    try:
-        import sb3_latent_safe.envs  # noqa: F401
-    except ImportError:
-        return False
-    return "SafeBEV-LaneKeep-v0" in gym.registry
-
-
 @pytest.mark.slow  # a learning test, as above
-@pytest.mark.skipif(not _safebev_registered(), reason="sb3_latent_safe.envs (SafeBEV) is not available")
 def test_training_on_recorded_safebev_episodes_lowers_the_losses(one_thread):
+    import sb3_latent_safe.envs  # noqa: F401  (registers the ids)
     from sb3_latent_safe.envs.scripted import RandomDriver
 
     th.manual_seed(0)
