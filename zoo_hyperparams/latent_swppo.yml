@@ -3,7 +3,7 @@
 # Keyed by env id; `default:` serves every other id. Found without --conf-file (sb3_latent_safe.zoo).
 # Tuning status: NOT tuned. The networks are the CPU-sized configuration of benchmarks/learning_curves.py
 # (latent_kwargs); the update schedule (n_steps 500, collect_interval 3, sequence_batch_size 8, seed_steps 500)
-# and n_timesteps 2000 are a short CPU budget so that the README's main job ends in a few minutes on 2 cores:
+# and n_timesteps 2000 are a short CPU budget so that the README's zoo example (the command above) ends in about a minute:
 # a smoke run, not a result (one actor update after each world-model update, so that it reaches the actor at all).
 # For real runs raise n_timesteps (-n 200000) and use the benchmark's schedule (TRAINMIX_BENCHMARK):
 # -params n_steps:100 collect_interval:60 policy_update_interval:3 sequence_batch_size:16 seed_steps:1000

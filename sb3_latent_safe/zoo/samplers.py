@@ -37,6 +37,7 @@ SAFETY_PARAMETERS = frozenset(
         "unsafe_threshold",
         "barrier_kwargs",
         "cost_limit",
+        "cost_rate_limit",
         "lagrangian_lr",
         "lagrangian_kp",
         "lagrangian_kd",
