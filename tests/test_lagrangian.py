@@ -78,14 +78,59 @@ def test_without_a_limit_the_multiplier_stays_off_and_unlogged():
     assert limited.train_diagnostics["safety/lagrange_multiplier"] == limited.lagrange_multiplier
 
 
+def test_proportional_term_prices_a_rise_at_once_and_leaves_the_integral_as_dual_ascent():
+    kp, lr, limit = 4.0, 0.5, 0.1
+    model = LatentSWPPO(
+        "BEVPolicy", lanekeep(), seed=0, cost_rate_limit=limit, lagrangian_lr=lr, lagrangian_kp=kp,
+        initial_lagrange_multiplier=0.3, **TINY,
+    )  # fmt: skip
+    assert model.lagrange_multiplier == 0.3 and model.cost_price == 0.3  # before any update: the initial value
+    model.learn(ONE_UPDATE)
+    model.lagrange_multiplier, n = 0.3, TINY["n_steps"]
+    _set_newest_costs(model, np.r_[np.ones(n // 2), np.zeros(n - n // 2)])  # a rate of 0.5: 0.4 above the limit
+    logs = model._update_lagrange_multiplier()
+    assert model.lagrange_multiplier == pytest.approx(0.3 + lr * 0.4)  # the integral: plain dual ascent
+    assert model.cost_price == pytest.approx(0.3 + lr * 0.4 + kp * 0.4) == logs["safety/cost_price"]
+    _set_newest_costs(model, np.zeros(n))  # back under the limit: the price falls below the integral at once
+    model._update_lagrange_multiplier()
+    assert model.lagrange_multiplier == pytest.approx(0.3 + lr * 0.4 - lr * 0.1)
+    assert model.cost_price == pytest.approx(max(0.0, 0.3 + lr * 0.3 - kp * 0.1))
+
+
+def test_priced_reward_uses_the_proportional_price():
+    model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, cost_rate_limit=0.0, lagrangian_kp=2.0, **TINY)
+    model.learn(ONE_UPDATE)
+    batch = model._sample_world_model_batch()
+    _, posterior = model._train_world_model(batch)
+    model.lagrange_multiplier, model._lagrange_proportional = 0.5, 1.0  # price 1.5
+    model._return_percentiles = (0.0, 0.0)
+    th.manual_seed(3)
+    model._imagine(posterior, batch)
+    priced = model.imagination_buffer.rewards.copy()
+    model.lagrange_multiplier, model._lagrange_proportional = 0.0, 0.0
+    model._return_percentiles = (0.0, 0.0)
+    th.manual_seed(3)
+    model._imagine(posterior, batch)
+    plain, costs = model.imagination_buffer.rewards.copy(), model.imagination_buffer.costs.copy()
+    np.testing.assert_allclose(priced, plain - 1.5 * costs, rtol=0, atol=1e-6)
+
+
+def test_the_default_gain_logs_no_price_and_prices_at_the_multiplier():
+    model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, cost_rate_limit=0.0, **TINY)
+    model.learn(ONE_UPDATE)
+    assert "safety/cost_price" not in model.train_diagnostics
+    assert model.cost_price == model.lagrange_multiplier > 0.0
+
+
 @pytest.mark.parametrize("algo", [LatentSWPPO, LatentPPO])
 def test_multiplier_survives_save_and_load(tmp_path, algo):
     model = algo("BEVPolicy", lanekeep(), seed=0, cost_rate_limit=0.05, lagrangian_lr=0.3, **TINY)
     model.learn(ONE_UPDATE)
-    model.lagrange_multiplier = 1.2345678901234567
+    model.lagrange_multiplier, model._lagrange_proportional = 1.2345678901234567, -0.25
     model.save(tmp_path / "model.zip")
     loaded = algo.load(tmp_path / "model.zip", device="cpu")
     assert loaded.lagrange_multiplier == model.lagrange_multiplier
+    assert loaded.cost_price == model.cost_price == pytest.approx(1.2345678901234567 - 0.25)
     assert (loaded.cost_rate_limit, loaded.lagrangian_lr) == (0.05, 0.3)
 
 
@@ -97,6 +142,9 @@ def test_multiplier_survives_save_and_load(tmp_path, algo):
         ("cost_rate_limit", "low"),
         ("lagrangian_lr", 0.0),
         ("lagrangian_lr", float("nan")),
+        ("lagrangian_kp", -1.0),
+        ("lagrangian_kp", float("inf")),
+        ("initial_lagrange_multiplier", -0.5),
     ],
 )
 def test_bad_lagrangian_arguments_name_the_argument(name, value):

@@ -186,7 +186,12 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         ``lagrangian_lr * (rate - cost_rate_limit)`` (kept >= 0), ``rate`` the mean real cost per step of the newest
         rollout (the current policy's). The barrier's one-step condition cannot ask for a state that one step of
         braking does not reach; this term prices every unsafe imagined step of the horizon
-    :param lagrangian_lr: the multiplier's step per unit of cost rate above the limit
+    :param lagrangian_lr: the multiplier's step per unit of cost rate above the limit (the integral gain)
+    :param lagrangian_kp: proportional gain (default 0: plain dual ascent). The imagined cost is then priced at
+        ``max(0, lambda + lagrangian_kp * (rate - cost_rate_limit))``: a rise of the cost rate is priced at once,
+        not only after the multiplier has integrated it (the PI Lagrangian of Stooke et al., 2020); ``lambda`` itself
+        stays the dual-ascent integral
+    :param initial_lagrange_multiplier: ``lambda`` before the first update (>= 0; default 0)
     :param _init_setup_model: build the networks now (SB3's ``load`` passes False)
     """
 
@@ -256,6 +261,8 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         dynamics_horizon: int = 5,
         cost_rate_limit: float | None = None,
         lagrangian_lr: float = 0.2,
+        lagrangian_kp: float = 0.0,
+        initial_lagrange_multiplier: float = 0.0,
         _init_setup_model: bool = True,
     ):
         # PPO.__init__ only adds checks of batch_size against n_steps * n_envs, which count real steps here, not
@@ -313,8 +320,13 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         self.dynamics_horizon = dynamics_horizon
         self.cost_rate_limit = cost_rate_limit
         self.lagrangian_lr = lagrangian_lr
-        #: the Lagrange multiplier on the imagined cost (0 while ``cost_rate_limit`` is None); saved with the model
-        self.lagrange_multiplier = 0.0
+        self.lagrangian_kp = lagrangian_kp
+        self.initial_lagrange_multiplier = initial_lagrange_multiplier
+        #: the Lagrange multiplier on the imagined cost, the dual-ascent integral (stays at its initial value while
+        #: ``cost_rate_limit`` is None); saved with the model
+        self.lagrange_multiplier = initial_lagrange_multiplier
+        #: ``lagrangian_kp`` x the last update's (rate - limit); the price is ``max(0, lambda + this)``
+        self._lagrange_proportional = 0.0
         if _init_setup_model:
             # A new model gets the bounded distribution and the slow critic unless told otherwise. SB3's load() passes
             # False and restores the saved policy_kwargs: a checkpoint from before these options has neither key, and
@@ -405,6 +417,12 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
             isinstance(self.lagrangian_lr, (int, float)) and np.isfinite(self.lagrangian_lr) and self.lagrangian_lr > 0.0,
             f"lagrangian_lr must be a finite number > 0, got {self.lagrangian_lr!r}",
         )
+        for name in ("lagrangian_kp", "initial_lagrange_multiplier"):
+            value = getattr(self, name)
+            _check(
+                isinstance(value, (int, float)) and np.isfinite(value) and value >= 0.0,
+                f"{name} must be a finite number >= 0, got {value!r}",
+            )
         _check(self.eta > 0.0, f"eta must be > 0 (the margin of Eq. 9), got {self.eta}")
         _check(0.0 < self.alpha <= 1.0, f"alpha must be in (0, 1] (the class-K slope of Eq. 7), got {self.alpha}")
         _check(0.0 < self.unsafe_threshold < 1.0, f"unsafe_threshold must be in (0, 1), got {self.unsafe_threshold}")
@@ -663,8 +681,9 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         n_chunks, length = posterior.belief.shape[:2]
         assert (n_chunks, length) == (self.sequence_batch_size, self.chunk_length), posterior.belief.shape
         imagined = imagine(self.policy, posterior, self.imagination_horizon, slow_values=self.slow_critic_rate is not None)
-        if self.lagrange_multiplier > 0.0:  # the PPO term and its critic see the priced reward; the logs the model's own
-            self._store(imagined._replace(rewards=imagined.rewards - self.lagrange_multiplier * imagined.costs))
+        price = self.cost_price if self.cost_rate_limit is not None else 0.0
+        if price > 0.0:  # the PPO term and its critic see the priced reward; the logs the model's own
+            self._store(imagined._replace(rewards=imagined.rewards - price * imagined.costs))
         else:
             self._store(imagined)
         outcomes = discounted_outcomes(imagined, batch, self.gamma)
@@ -712,9 +731,12 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
     def _update_lagrange_multiplier(self) -> dict[str, float]:
         """
         Dual ascent on ``cost_rate_limit``: ``lambda <- max(0, lambda + lagrangian_lr * (rate - limit))``, ``rate`` the
-        mean real cost per step of the newest rollout (``n_steps`` per env, acted by the policy before this update).
+        mean real cost per step of the newest rollout (``n_steps`` per env, acted by the policy before this update);
+        with ``lagrangian_kp`` > 0 the proportional term ``lagrangian_kp * (rate - limit)`` is kept for
+        :attr:`cost_price`.
 
-        :return: ``safety/lagrange_multiplier`` and ``safety/rollout_cost_rate``; empty when the Lagrangian is off
+        :return: ``safety/lagrange_multiplier`` and ``safety/rollout_cost_rate`` (and ``safety/cost_price`` when
+            ``lagrangian_kp`` > 0); empty when the Lagrangian is off
         """
         if self.cost_rate_limit is None:
             return {}
@@ -723,8 +745,19 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         if length < 1:
             return {}
         rate = float(buffer.costs[newest_rows(buffer, length)].mean())
-        self.lagrange_multiplier = max(0.0, self.lagrange_multiplier + self.lagrangian_lr * (rate - self.cost_rate_limit))
-        return {"safety/lagrange_multiplier": self.lagrange_multiplier, "safety/rollout_cost_rate": rate}
+        error = rate - self.cost_rate_limit
+        self.lagrange_multiplier = max(0.0, self.lagrange_multiplier + self.lagrangian_lr * error)
+        logs = {"safety/lagrange_multiplier": self.lagrange_multiplier, "safety/rollout_cost_rate": rate}
+        if self.lagrangian_kp > 0.0:  # only then: the default's logs (and diagnostics columns) stay as they were
+            self._lagrange_proportional = self.lagrangian_kp * error
+            logs["safety/cost_price"] = self.cost_price
+        return logs
+
+    @property
+    def cost_price(self) -> float:
+        """What one unit of imagined cost costs in the imagined reward: ``max(0, lambda + lagrangian_kp * (rate -
+        limit))`` of the last update (``lambda`` itself with the default ``lagrangian_kp = 0``)."""
+        return max(0.0, self.lagrange_multiplier + self._lagrange_proportional)
 
     def _on_policy_model_error(self) -> dict[str, float]:
         """
