@@ -1164,17 +1164,20 @@ def summary(folder: str, env_id: str) -> str:
             "",
             f"Env steps until the training return, averaged as the final return is (mean over the last {window:.0f} "
             f"env steps, then over seeds), first reaches PPO's final return, {target:.2f}; ratio = PPO's steps / "
-            "the algorithm's steps (> 1: fewer env steps than PPO):",
+            "the algorithm's steps (> 1: fewer env steps than PPO); the last column averages over trailing "
+            f"{COLLAPSE_WINDOW}-step windows instead, as issue 18's 'by {EARLY_STEPS} env steps' bar does:",
             "",
-            "| algo | env steps to PPO's final return | ratio |",
-            "|---|---|---|",
+            f"| algo | env steps to PPO's final return | ratio | over trailing-{COLLAPSE_WINDOW} windows |",
+            "|---|---|---|---|",
         ]
         for algo, by_seed in data.items():
             steps = steps_to_reach(by_seed, target, window)
+            short = steps_to_reach(by_seed, target, COLLAPSE_WINDOW)
             reached = not np.isnan(steps)
             lines.append(
                 f"| {algo} | {f'{steps:.0f}' if reached else 'not reached'} | "
-                f"{f'{ppo_steps / steps:.2f}' if reached and not np.isnan(ppo_steps) else '-'} |"
+                f"{f'{ppo_steps / steps:.2f}' if reached and not np.isnan(ppo_steps) else '-'} | "
+                f"{'not reached' if np.isnan(short) else f'{short:.0f}'} |"
             )
     lines += ["", *stability_lines(data)]
     per_scenario = scenario_lines(folder, env_id, data)

@@ -59,6 +59,22 @@ def test_steps_to_reach_skips_rows_where_no_episode_ended():
     assert learning_curves.steps_to_reach(by_seed, 10.0, window_steps=0) == 1000
 
 
+def test_summary_gives_the_steps_to_ppos_final_over_the_final_and_the_trailing_1500_windows(tmp_path):
+    steps = range(500, 30_500, 500)
+    returns = {"ppo": [100.0] * len(steps), "latent_swppo": [step / 100 for step in steps]}  # 100 at 10k, rising
+    for algo, values in returns.items():
+        path = learning_curves.run_csv(str(tmp_path), algo, ENV, 0)
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with open(path, "w", newline="") as file:
+            writer = csv.writer(file)
+            writer.writerow(learning_curves.COLUMNS)
+            writer.writerows([algo, ENV, 0, step, step / 10, value, 0.0, 0.0] for step, value in zip(steps, values))
+    lines = learning_curves.summary(str(tmp_path), ENV).splitlines()
+    (row,) = [line for line in lines if line.startswith("| latent_swppo | ") and line.count("|") == 5]
+    # final window 3000 steps: rows 8500..11500 first average 100; trailing 1500: rows 9500..11000
+    assert [c.strip() for c in row.split("|")[1:-1]] == ["latent_swppo", "11500", f"{500 / 11500:.2f}", "11000"]
+
+
 def test_stability_flags_a_final_below_the_fraction_of_the_best_trailing_window():
     steps = list(range(500, 30500, 500))  # 60 rows to 30k
     rising_then_falling = [10.0] * 20 + [100.0] * 30 + [50.0] * 10  # final (last 3000 steps: 6 rows) = 50
