@@ -82,7 +82,7 @@ def test_proportional_term_prices_a_rise_at_once_and_leaves_the_integral_as_dual
     kp, lr, limit = 4.0, 0.5, 0.1
     model = LatentSWPPO(
         "BEVPolicy", lanekeep(), seed=0, cost_rate_limit=limit, lagrangian_lr=lr, lagrangian_kp=kp,
-        initial_lagrange_multiplier=0.3, **TINY,
+        initial_lagrangian=0.3, **TINY,
     )  # fmt: skip
     assert model.lagrange_multiplier == 0.3 and model.cost_price == 0.3  # before any update: the initial value
     model.learn(ONE_UPDATE)
@@ -144,7 +144,7 @@ def test_multiplier_survives_save_and_load(tmp_path, algo):
         ("lagrangian_lr", float("nan")),
         ("lagrangian_kp", -1.0),
         ("lagrangian_kp", float("inf")),
-        ("initial_lagrange_multiplier", -0.5),
+        ("initial_lagrangian", -0.5),
     ],
 )
 def test_bad_lagrangian_arguments_name_the_argument(name, value):

@@ -191,7 +191,7 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         ``max(0, lambda + lagrangian_kp * (rate - cost_rate_limit))``: a rise of the cost rate is priced at once,
         not only after the multiplier has integrated it (the PI Lagrangian of Stooke et al., 2020); ``lambda`` itself
         stays the dual-ascent integral
-    :param initial_lagrange_multiplier: ``lambda`` before the first update (>= 0; default 0)
+    :param initial_lagrangian: ``lambda`` before the first update (>= 0; default 0; PPOLagrangian's name and meaning)
     :param _init_setup_model: build the networks now (SB3's ``load`` passes False)
     """
 
@@ -262,7 +262,7 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         cost_rate_limit: float | None = None,
         lagrangian_lr: float = 0.2,
         lagrangian_kp: float = 0.0,
-        initial_lagrange_multiplier: float = 0.0,
+        initial_lagrangian: float = 0.0,
         _init_setup_model: bool = True,
     ):
         # PPO.__init__ only adds checks of batch_size against n_steps * n_envs, which count real steps here, not
@@ -321,10 +321,10 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         self.cost_rate_limit = cost_rate_limit
         self.lagrangian_lr = lagrangian_lr
         self.lagrangian_kp = lagrangian_kp
-        self.initial_lagrange_multiplier = initial_lagrange_multiplier
+        self.initial_lagrangian = initial_lagrangian
         #: the Lagrange multiplier on the imagined cost, the dual-ascent integral (stays at its initial value while
         #: ``cost_rate_limit`` is None); saved with the model
-        self.lagrange_multiplier = initial_lagrange_multiplier
+        self.lagrange_multiplier = initial_lagrangian
         #: ``lagrangian_kp`` x the last update's (rate - limit); the price is ``max(0, lambda + this)``
         self._lagrange_proportional = 0.0
         if _init_setup_model:
@@ -417,7 +417,7 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
             isinstance(self.lagrangian_lr, (int, float)) and np.isfinite(self.lagrangian_lr) and self.lagrangian_lr > 0.0,
             f"lagrangian_lr must be a finite number > 0, got {self.lagrangian_lr!r}",
         )
-        for name in ("lagrangian_kp", "initial_lagrange_multiplier"):
+        for name in ("lagrangian_kp", "initial_lagrangian"):
             value = getattr(self, name)
             _check(
                 isinstance(value, (int, float)) and np.isfinite(value) and value >= 0.0,

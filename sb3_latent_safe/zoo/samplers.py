@@ -42,7 +42,6 @@ SAFETY_PARAMETERS = frozenset(
         "lagrangian_kp",
         "lagrangian_kd",
         "initial_lagrangian",
-        "initial_lagrange_multiplier",
         "cost_vf_coef",
     }
 )
