@@ -396,3 +396,75 @@ def test_training_on_recorded_safebev_episodes_lowers_the_losses(one_thread):
     after = held_out_losses(model, test_batch)
     assert after["recon"] < 0.7 * before["recon"] and after["recon_mse"] < 0.3 * before["recon_mse"], (before, after)
     assert after["reward"] < before["reward"] and after["cost"] < before["cost"], (before, after)
+
+
+def test_overshooting_scores_each_window_against_the_row_it_reaches():
+    th.manual_seed(0)
+    model = LatentWorldModel(obs_space(), ACT_SPACE, overshooting_steps=2, **SMALL)
+    batch = random_batch(2, 5)
+    is_first, is_terminal = batch.is_first.clone(), batch.is_terminal.clone()
+    is_first[1, 3] = True  # chunk 1: a new episode at row 3, so no window may step from row <= 2 across it
+    is_terminal[0, 2] = True  # chunk 0: the episode ends on row 2
+    is_terminal[1, 2] = True
+    batch = batch._replace(is_first=is_first, is_terminal=is_terminal)
+    post = model.compute_loss(batch).posterior.detach()
+    bce = th.nn.functional.binary_cross_entropy_with_logits
+    with th.no_grad():
+        got = model.overshooting_losses(post, *batch[1:], sample=False)
+        sums, count = {"reward": 0.0, "cost": 0.0, "cont": 0.0}, 0
+        for b, t, k in itertools.product(range(2), range(5), (1, 2)):
+            rows = range(t + 1, t + k + 1)
+            if t + k >= 5 or any(is_first[b, r] for r in rows):
+                continue
+            state = post.map(lambda x, b=b, t=t: x[b, t][None])
+            for r in rows:
+                state = model.rssm.img_step(state, batch.actions[b, r][None], sample=False)
+            f = model.features(state)
+            target = t + k
+            sums["reward"] += float((model.reward(f) - batch.rewards[b, target]).pow(2))
+            sums["cost"] += float(bce(model.cost_logits(f), batch.costs[b, target][None]))
+            cont = 1.0 - is_terminal[b, target].float()[None]
+            sums["cont"] += float(bce(model.cont_logits(f), cont))
+            count += 1
+    assert count == 4 + 3 + 3 + 1  # one- and two-step windows: chunk 0 4 + 3; chunk 1 3 + 1 (row 3 starts an episode)
+    for name in sums:
+        assert got[name].item() == pytest.approx(sums[name] / count, rel=1e-5), name
+
+
+def test_overshooting_adds_its_head_losses_and_trains_the_prior():
+    th.manual_seed(0)
+    model = LatentWorldModel(obs_space(), ACT_SPACE, overshooting_steps=3, overshooting_scale=0.5, **SMALL)
+    batch = random_batch(3, 6)
+    th.manual_seed(1)
+    total, terms, metrics, post = model.compute_loss(batch)
+    base = sum(model.config.loss_scales[k] * terms[k] for k in LOSS_TERMS)
+    overshoot = {k: metrics[f"overshoot_{k}_loss"] for k in ("reward", "cost", "cont")}
+    # float32 totals of a few thousand: compare to a few of their ulps
+    assert float(total - base) == pytest.approx(0.5 * sum(overshoot.values()), abs=1e-6 * float(total))
+    assert all(np.isfinite(v) and v > 0 for v in overshoot.values())
+    # the overshooting term alone reaches the prior's GRU (the dynamics learn to carry what the heads need)
+    th.manual_seed(1)
+    extra = model.overshooting_losses(post, *batch[1:])
+    model.zero_grad()
+    sum(extra.values()).backward()
+    assert model.rssm.gru.weight_hh.grad is not None and model.rssm.gru.weight_hh.grad.abs().sum() > 0
+    # off by default: no overshooting metrics, the total is the five terms
+    plain = LatentWorldModel(obs_space(), ACT_SPACE, **SMALL)
+    total, terms, metrics, _ = plain.compute_loss(batch)
+    assert not any(key.startswith("overshoot") for key in metrics)
+    th.testing.assert_close(total, sum(plain.config.loss_scales[k] * terms[k] for k in LOSS_TERMS))
+
+
+@pytest.mark.parametrize(
+    "overrides, match",
+    [
+        ({"overshooting_steps": -1}, "overshooting_steps"),
+        ({"overshooting_steps": True}, "overshooting_steps"),
+        ({"overshooting_steps": 2.0}, "overshooting_steps"),
+        ({"overshooting_scale": 0.0}, "overshooting_scale"),
+        ({"overshooting_scale": float("nan")}, "overshooting_scale"),
+    ],
+)
+def test_bad_overshooting_settings_are_refused(overrides, match):
+    with pytest.raises(ValueError, match=match):
+        WorldModelConfig(**overrides)

@@ -90,6 +90,15 @@ class WorldModelConfig:
         saves a full-size output per layer, and for ELU the backward computes the derivative from the output
         (``y + 1`` where ``x <= 0``) instead of ``exp(x)``: the same function, with float32 rounding differences
         (ReLU's gradients stay exact). ``benchmarks/results/world_model_speed.md`` measures it
+    :param overshooting_steps: opt-in (default 0: off, the loss bit-identical to before). With ``K`` > 0 the reward,
+        cost and continuation heads are also trained on open-loop prior states: from every posterior state of a
+        chunk the prior steps ``k = 1 .. K`` along the recorded actions, and the heads at each step answer for the
+        real row ``t + k`` (windows that cross an episode start or the chunk's end are left out). Imagination reads
+        the heads on prior states only; trained on posterior states alone they missed most failure endings one to
+        five steps ahead (``benchmarks/open_loop_endings.py``). The same unroll-and-predict as MuZero's and
+        TD-MPC's (both ``K = 5``), here for the heads beside the usual filtering loss; not in the paper
+    :param overshooting_scale: weight of those head losses (each also weighted by its ``loss_scales`` entry), averaged
+        over the valid windows and steps
     :param retain_freed_memory: on (the default), the first :meth:`LatentWorldModel.update` raises glibc's mmap and
         trim thresholds for the whole process (:func:`~sb3_latent_safe.common.latent.world_model.memory.retain_freed_memory`),
         so that the activation buffers freed after an update are reused instead of being faulted in again; the same
@@ -120,6 +129,8 @@ class WorldModelConfig:
     adam_eps: float = 1e-5
     max_grad_norm: float = 100.0
     inplace_activations: bool = False
+    overshooting_steps: int = 0
+    overshooting_scale: float = 1.0
     retain_freed_memory: bool = True
 
     def __post_init__(self) -> None:
@@ -148,6 +159,12 @@ class WorldModelConfig:
         for name in ("inplace_activations", "retain_freed_memory"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name} must be a bool, got {getattr(self, name)!r}")
+        steps = self.overshooting_steps
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
+            raise ValueError(f"overshooting_steps must be an int >= 0 (0: off), got {steps!r}")
+        scale = self.overshooting_scale
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not (math.isfinite(scale) and scale > 0):
+            raise ValueError(f"overshooting_scale must be a finite number > 0, got {self.overshooting_scale!r}")
         if self.inplace_activations and self.activation not in INPLACE_ACTIVATIONS:
             raise ValueError(f"inplace_activations needs activation in {list(INPLACE_ACTIVATIONS)}, got {self.activation!r}")
 
@@ -412,6 +429,10 @@ class LatentWorldModel(nn.Module):
         terms = {"kl": kl_loss, "recon": recon_loss.mean(), "reward": reward_loss, "cost": cost_loss, "cont": cont_loss}
         assert terms.keys() == cfg.loss_scales.keys(), (terms.keys(), cfg.loss_scales.keys())
         total = sum(cfg.loss_scales[name] * term for name, term in terms.items())
+        overshoot: dict[str, th.Tensor] = {}
+        if cfg.overshooting_steps > 0:
+            overshoot = self.overshooting_losses(post, actions, rewards, costs, is_first, is_terminal)
+            total = total + cfg.overshooting_scale * sum(cfg.loss_scales[name] * overshoot[name] for name in overshoot)
 
         with th.no_grad():
             # the calibrated probability, as cost_probability gives it (the same when cost_pos_weight is 1)
@@ -430,9 +451,57 @@ class LatentWorldModel(nn.Module):
                 "cont_accuracy": ((cont_logit > 0).float() == cont_target).float().mean(),
             }
             diagnostics |= {f"{name}_loss": term.detach() for name, term in terms.items()}
+            diagnostics |= {f"overshoot_{name}_loss": term.detach() for name, term in overshoot.items()}
             values = th.stack(list(diagnostics.values())).tolist()  # one device sync for all metrics
         metrics = dict(zip(diagnostics, values, strict=True))
         return WorldModelLoss(total, terms, metrics, post)
+
+    def overshooting_losses(
+        self,
+        post: RSSMState,
+        actions: th.Tensor,
+        rewards: th.Tensor,
+        costs: th.Tensor,
+        is_first: th.Tensor,
+        is_terminal: th.Tensor,
+        sample: bool = True,
+    ) -> dict[str, th.Tensor]:
+        """
+        The heads' losses on open-loop prior states (``overshooting_steps``): from the posterior at every row ``t``,
+        ``k = 1 .. K`` prior steps (sampled, as imagination samples) along the recorded actions ``a_t .. a_{t+k-1}``
+        (rows ``t + 1 .. t + k``), each scored against row ``t + k``'s reward, cost and continuation. A window is
+        valid while ``t + k`` is inside the chunk and no row in ``t + 1 .. t + k`` starts an episode. Gradients reach
+        the heads, the prior and (through the start states) the filter.
+
+        :param post: posterior states ``(B, L)``
+        :param sample: sample the prior states (imagination does) or take their means
+        :return: ``reward``, ``cost`` and ``cont`` losses, each the mean over the valid (window, step) pairs
+        """
+        cfg = self.config
+        batch_size, length = rewards.shape
+        steps = min(cfg.overshooting_steps, length - 1)
+        state = post.map(lambda x: x.flatten(0, 1))  # (B*L, D): start row t = index % L
+        start_row = th.arange(length, device=rewards.device).repeat(batch_size)
+        chunk = th.arange(batch_size, device=rewards.device).repeat_interleave(length)
+        valid = th.ones(batch_size * length, dtype=th.bool, device=rewards.device)
+        cont_target = 1.0 - is_terminal.float()
+        sums = {name: rewards.new_zeros(()) for name in ("reward", "cost", "cont")}
+        count = rewards.new_zeros(())
+        for k in range(1, steps + 1):
+            row = (start_row + k).clamp(max=length - 1)
+            valid = valid & (start_row + k < length) & ~is_first[chunk, row]
+            state = self.rssm.img_step(state, actions[chunk, row], sample=sample)
+            feat = self.features(state)
+            weight = valid.float()
+            reward_raw = self.reward_head(feat).squeeze(-1)
+            target = symlog(rewards[chunk, row]) if cfg.reward_transform == "symlog" else rewards[chunk, row]
+            sums["reward"] = sums["reward"] + ((reward_raw - target).pow(2) * weight).sum()
+            cost_loss = bernoulli_loss(self.cost_logits(feat), costs[chunk, row], cfg.cost_pos_weight)
+            sums["cost"] = sums["cost"] + (cost_loss * weight).sum()
+            cont_loss = bernoulli_loss(self.cont_logits(feat), cont_target[chunk, row], 1.0)
+            sums["cont"] = sums["cont"] + (cont_loss * weight).sum()
+            count = count + weight.sum()
+        return {name: value / count.clamp(min=1.0) for name, value in sums.items()}
 
     def loss(self, batch: SequenceBatch) -> tuple[th.Tensor, dict[str, th.Tensor], dict[str, float]]:
         """
