@@ -115,6 +115,38 @@ def test_priced_reward_uses_the_proportional_price():
     np.testing.assert_allclose(priced, plain - 1.5 * costs, rtol=0, atol=1e-6)
 
 
+def test_failure_cost_to_go_prices_a_costly_ending_as_an_absorbing_cost():
+    model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, cost_rate_limit=0.0, failure_cost_to_go=True, **TINY)
+    model.learn(ONE_UPDATE)
+    batch = model._sample_world_model_batch()
+    _, posterior = model._train_world_model(batch)
+    buffer = model.imagination_buffer
+
+    def imagine_with(multiplier: float, to_go: bool):
+        model.lagrange_multiplier, model.failure_cost_to_go = multiplier, to_go
+        model._return_percentiles = (0.0, 0.0)
+        th.manual_seed(3)
+        model._imagine(posterior, batch)
+        return buffer.rewards.copy(), buffer.costs.copy(), buffer.continuation.copy()
+
+    plain, costs, cont = imagine_with(0.0, True)  # no price: the flag changes nothing
+    np.testing.assert_array_equal(imagine_with(0.0, False)[0], plain)
+    priced, _, _ = imagine_with(1.5, True)
+    to_go = model.gamma / (1.0 - model.gamma)
+    np.testing.assert_allclose(priced, plain - 1.5 * costs * (1.0 + (1.0 - cont) * to_go), rtol=1e-5, atol=1e-5)
+    assert ((1.0 - cont) * costs).max() > 0.0  # some step ends with a cost: the term is visible
+    np.testing.assert_allclose(imagine_with(1.5, False)[0], plain - 1.5 * costs, rtol=0, atol=1e-6)
+
+
+def test_failure_cost_to_go_needs_the_lagrangian_and_a_discount():
+    with pytest.raises(ValueError, match="set cost_rate_limit"):
+        LatentSWPPO("BEVPolicy", lanekeep(), failure_cost_to_go=True, **TINY)
+    with pytest.raises(ValueError, match="gamma < 1"):
+        LatentSWPPO("BEVPolicy", lanekeep(), cost_rate_limit=0.02, failure_cost_to_go=True, **{**TINY, "gamma": 1.0})
+    with pytest.raises(ValueError, match="must be a bool"):
+        LatentSWPPO("BEVPolicy", lanekeep(), cost_rate_limit=0.02, failure_cost_to_go=1, **TINY)
+
+
 def test_the_default_gain_logs_no_price_and_prices_at_the_multiplier():
     model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, cost_rate_limit=0.0, **TINY)
     model.learn(ONE_UPDATE)

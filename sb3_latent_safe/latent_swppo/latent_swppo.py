@@ -192,6 +192,12 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         not only after the multiplier has integrated it (the PI Lagrangian of Stooke et al., 2020); ``lambda`` itself
         stays the dual-ascent integral
     :param initial_lagrangian: ``lambda`` before the first update (>= 0; default 0; PPOLagrangian's name and meaning)
+    :param failure_cost_to_go: opt-in (default False; only with ``cost_rate_limit``). An imagined step that ends the
+        episode with a cost is priced as entering an absorbing state that costs 1 per step from then on: its cost
+        becomes ``P(c = 1) * (1 + (1 - cont) * gamma / (1 - gamma))``, ``cont`` the continuation head at the state
+        it arrives in. Without it, once the priced reward of driving on falls below zero, a failure ending that
+        imagination foresees is a way out of the priced costs (docs/latent_swppo_results.md, "Imagination does
+        not see the failure endings coming"). Not in the paper
     :param _init_setup_model: build the networks now (SB3's ``load`` passes False)
     """
 
@@ -263,6 +269,7 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         lagrangian_lr: float = 0.2,
         lagrangian_kp: float = 0.0,
         initial_lagrangian: float = 0.0,
+        failure_cost_to_go: bool = False,
         _init_setup_model: bool = True,
     ):
         # PPO.__init__ only adds checks of batch_size against n_steps * n_envs, which count real steps here, not
@@ -322,6 +329,7 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         self.lagrangian_lr = lagrangian_lr
         self.lagrangian_kp = lagrangian_kp
         self.initial_lagrangian = initial_lagrangian
+        self.failure_cost_to_go = failure_cost_to_go
         #: the Lagrange multiplier on the imagined cost, the dual-ascent integral (stays at its initial value while
         #: ``cost_rate_limit`` is None); saved with the model
         self.lagrange_multiplier = initial_lagrangian
@@ -423,6 +431,18 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
                 isinstance(value, (int, float)) and np.isfinite(value) and value >= 0.0,
                 f"{name} must be a finite number >= 0, got {value!r}",
             )
+        _check(
+            isinstance(self.failure_cost_to_go, bool),
+            f"failure_cost_to_go must be a bool, got {self.failure_cost_to_go!r}",
+        )
+        _check(
+            not self.failure_cost_to_go or self.cost_rate_limit is not None,
+            "failure_cost_to_go prices the imagined cost of the Lagrangian: set cost_rate_limit as well",
+        )
+        _check(
+            not self.failure_cost_to_go or self.gamma < 1.0,
+            f"failure_cost_to_go needs gamma < 1 (the absorbing cost's sum gamma / (1 - gamma)), got {self.gamma}",
+        )
         _check(self.eta > 0.0, f"eta must be > 0 (the margin of Eq. 9), got {self.eta}")
         _check(0.0 < self.alpha <= 1.0, f"alpha must be in (0, 1] (the class-K slope of Eq. 7), got {self.alpha}")
         _check(0.0 < self.unsafe_threshold < 1.0, f"unsafe_threshold must be in (0, 1), got {self.unsafe_threshold}")
@@ -683,7 +703,11 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         imagined = imagine(self.policy, posterior, self.imagination_horizon, slow_values=self.slow_critic_rate is not None)
         price = self.cost_price if self.cost_rate_limit is not None else 0.0
         if price > 0.0:  # the PPO term and its critic see the priced reward; the logs the model's own
-            self._store(imagined._replace(rewards=imagined.rewards - price * imagined.costs))
+            costs = imagined.costs
+            if self.failure_cost_to_go:  # a costly ending costs 1 per step for ever after: no way out by ending
+                ending = 1.0 - imagined.continuation[:, 1:]  # of the state each step arrives in: (N, H)
+                costs = costs * (1.0 + ending * (self.gamma / (1.0 - self.gamma)))
+            self._store(imagined._replace(rewards=imagined.rewards - price * costs))
         else:
             self._store(imagined)
         outcomes = discounted_outcomes(imagined, batch, self.gamma)

@@ -42,6 +42,7 @@ SAFETY_PARAMETERS = frozenset(
         "lagrangian_kp",
         "lagrangian_kd",
         "initial_lagrangian",
+        "failure_cost_to_go",
         "cost_vf_coef",
     }
 )
