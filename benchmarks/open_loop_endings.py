@@ -13,6 +13,7 @@ frame it reads
 ``k = 0`` is the posterior (the filter has seen the final frame): what the heads learned. ``k >= 1`` is what
 imagination (horizon 15 from every posterior state) sees. The same P(ended) over ``k``-step windows that end on a
 non-final frame is the false-alarm level. A prior that misses the ending lets the actor try the manoeuvre for free.
+The probe steps the prior's means (imagination samples), and the final frame is filtered with the posterior mean.
 
     python benchmarks/open_loop_endings.py --model <checkpoint>/model.zip --env-id SafeBEV-Highway-v0 \\
         --bev-size 64 --speed-channel --env-config '{"start_speed_range": [0.3, 1.3]}'

@@ -197,7 +197,10 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         becomes ``P(c = 1) * (1 + (1 - cont) * gamma / (1 - gamma))``, ``cont`` the continuation head at the state
         it arrives in. Without it, once the priced reward of driving on falls below zero, a failure ending that
         imagination foresees is a way out of the priced costs (docs/latent_swppo_results.md, "Imagination does
-        not see the failure endings coming"). Not in the paper
+        not see the failure endings coming"). Not in the paper. Caveats: ``P(c) * (1 - cont)`` treats the two heads as
+        independent, so a route completion with a cost on its last step is priced as a failure, and the continuation
+        head's small baseline ``1 - cont`` on ordinary steps (0.01-0.02) multiplies every cost by 2-3; and the
+        multiplier still constrains the real cost rate, where a failure counts once
     :param _init_setup_model: build the networks now (SB3's ``load`` passes False)
     """
 
