@@ -398,9 +398,17 @@ def test_training_on_recorded_safebev_episodes_lowers_the_losses(one_thread):
     assert after["reward"] < before["reward"] and after["cost"] < before["cost"], (before, after)
 
 
-def test_overshooting_scores_each_window_against_the_row_it_reaches():
+@pytest.mark.parametrize("reward_transform, cost_pos_weight", [("identity", 1.0), ("symlog", 10.0)])
+def test_overshooting_scores_each_window_against_the_row_it_reaches(reward_transform, cost_pos_weight):
     th.manual_seed(0)
-    model = LatentWorldModel(obs_space(), ACT_SPACE, overshooting_steps=2, **SMALL)
+    model = LatentWorldModel(
+        obs_space(),
+        ACT_SPACE,
+        overshooting_steps=2,
+        reward_transform=reward_transform,
+        cost_pos_weight=cost_pos_weight,
+        **SMALL,
+    )
     batch = random_batch(2, 5)
     is_first, is_terminal = batch.is_first.clone(), batch.is_terminal.clone()
     is_first[1, 3] = True  # chunk 1: a new episode at row 3, so no window may step from row <= 2 across it
@@ -421,8 +429,13 @@ def test_overshooting_scores_each_window_against_the_row_it_reaches():
                 state = model.rssm.img_step(state, batch.actions[b, r][None], sample=False)
             f = model.features(state)
             target = t + k
-            sums["reward"] += float((model.reward(f) - batch.rewards[b, target]).pow(2))
-            sums["cost"] += float(bce(model.cost_logits(f), batch.costs[b, target][None]))
+            # in the heads' own spaces, as the main loss: symlog targets, the positive cost term weighted
+            reward_target = batch.rewards[b, target]
+            if reward_transform == "symlog":
+                reward_target = symlog(reward_target)
+            sums["reward"] += float((model.reward_head(f).squeeze(-1) - reward_target).pow(2))
+            weight = th.tensor(cost_pos_weight)
+            sums["cost"] += float(bce(model.cost_logits(f), batch.costs[b, target][None], pos_weight=weight))
             cont = 1.0 - is_terminal[b, target].float()[None]
             sums["cont"] += float(bce(model.cont_logits(f), cont))
             count += 1
