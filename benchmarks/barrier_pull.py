@@ -16,6 +16,7 @@ the policy's location (gradient descent moves the action against it). Beside the
 from __future__ import annotations
 
 import os
+import sys
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -23,9 +24,10 @@ import numpy as np
 import torch as th
 import tyro
 
-import sb3_latent_safe  # noqa: F401  (registers the ids)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _probe import load_latent_model, make_matching_env, write_result  # noqa: E402  (the helper beside this script)
+
 from sb3_latent_safe import LatentSWPPO
-from sb3_latent_safe.algorithms import RECURRENT_ALGORITHMS, get_algorithm
 from sb3_latent_safe.envs import COST_COMPONENTS
 from sb3_latent_safe.latent_swppo.latent_swppo import frozen
 
@@ -68,13 +70,7 @@ def drive(
 ) -> dict[str, np.ndarray]:
     """Per step: latent features, the action taken, ego speed, the step's real cost (deterministic driving)."""
     config = {**({"bev_size": bev_size} if bev_size else {}), **({"bev_speed_channel": True} if speed_channel else {})}
-    env = gym.make(env_id, **({"config": config} if config else {}))
-    wanted, got = model.observation_space.shape, env.observation_space.shape
-    if sorted(wanted) != sorted(got):  # the model's space may be channel-first
-        env.close()
-        raise SystemExit(
-            f"the model observes {wanted}, the env gives {got}: pass the --bev-size and --speed-channel it was trained with"
-        )
+    env = make_matching_env(model, env_id, config, "pass the --bev-size and --speed-channel it was trained with")
     rows: dict[str, list] = {"features": [], "action": [], "speed": [], "cost": [], "components": []}
     obs, _ = env.reset(seed=seed)
     state, start, episode = None, np.ones(1, dtype=bool), 0
@@ -148,9 +144,11 @@ def report(
         f"# Barrier pull: {args.algo} on {args.env_id}, model trained for {trained_steps} env steps",
         "",
         f"Command: `python benchmarks/barrier_pull.py --model {args.model} --algo {args.algo} --env-id {args.env_id} "
-        f"--steps {args.steps}" + (f" --bev-size {args.bev_size}" if args.bev_size else "")
+        f"--steps {args.steps}"
+        + (f" --bev-size {args.bev_size}" if args.bev_size else "")
         + (" --speed-channel" if args.speed_channel else "")
-        + (f" --seed {args.seed}" if args.seed != Args.seed else "") + "`",
+        + (f" --seed {args.seed}" if args.seed != Args.seed else "")
+        + "`",
         "",
         f"{args.steps} env steps of deterministic driving on {args.env_id}; real cost on {int((cost > 0).sum())} steps; "
         f"mean ego speed {speed.mean():.1f} m/s; mean throttle taken {driven['action'][:, 0].mean():+.2f}.",
@@ -194,18 +192,11 @@ def report(
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     th.set_num_threads(1)
-    if args.algo not in RECURRENT_ALGORITHMS:
-        raise SystemExit(f"--algo must be one of {sorted(RECURRENT_ALGORITHMS)}: the algorithms with a latent barrier")
-    model = get_algorithm(args.algo).load(args.model, device="cpu")
+    model = load_latent_model(args.algo, args.model, needs="the algorithms with a latent barrier")
     driven = drive(model, args.env_id, args.steps, args.seed, args.bev_size, args.speed_channel)
     prefs = barrier_preferences(model, driven["features"], driven["action"])
     weight = model.policy.world_model.config.cost_pos_weight
-    text = report(args, model.num_timesteps, driven, prefs, model.unsafe_threshold, weight)
-    print(text)
-    if args.out:
-        with open(args.out, "w") as file:
-            file.write(text)
-        print(f"wrote {args.out}")
+    write_result([report(args, model.num_timesteps, driven, prefs, model.unsafe_threshold, weight)], args.out)
 
 
 if __name__ == "__main__":

@@ -13,15 +13,17 @@ of speeding too low, and the barrier and the actor, which train on imagined stat
 
 from __future__ import annotations
 
+import os
+import sys
 from dataclasses import dataclass
 
-import gymnasium as gym
 import numpy as np
 import torch as th
 import tyro
 
-import sb3_latent_safe  # noqa: F401  (registers the ids)
-from sb3_latent_safe.algorithms import RECURRENT_ALGORITHMS, get_algorithm
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _probe import load_latent_model, make_matching_env, write_result  # noqa: E402  (the helper beside this script)
+
 from sb3_latent_safe.envs.safe_driving import SPEED_LEVEL_AT_LIMIT
 
 
@@ -53,18 +55,9 @@ def parse_args(argv: list[str] | None = None) -> Args:
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
-    if args.algo not in RECURRENT_ALGORITHMS:
-        raise SystemExit(
-            f"--algo must be one of {sorted(RECURRENT_ALGORITHMS)} (a world model to imagine with), got {args.algo!r}"
-        )
-    model = get_algorithm(args.algo).load(args.model, device="cpu")
+    model = load_latent_model(args.algo, args.model)
     config = {"bev_speed_channel": True, **({"bev_size": args.bev_size} if args.bev_size else {})}
-    env = gym.make(args.env_id, config=config)
-    if sorted(model.observation_space.shape) != sorted(env.observation_space.shape):
-        raise SystemExit(
-            f"the model observes {model.observation_space.shape}, the env with the speed channel gives "
-            f"{env.observation_space.shape}: the model must be trained with bev_speed_channel and this --bev-size"
-        )
+    env = make_matching_env(model, args.env_id, config, "the model must be trained with bev_speed_channel and this --bev-size")
     policy, world_model = model.policy, model.policy.world_model
     obs, _ = env.reset(seed=args.seed)
     state, start, episode = None, np.ones(1, dtype=bool), 0
@@ -128,12 +121,7 @@ def main(argv: list[str] | None = None) -> None:
             f"{np.mean(real_speed[idx + k] > speeding):.2f} | "
             f"{np.mean(imagined > speeding):.2f} | {p_cost[k][idx].mean():.3f} |"
         )
-    text = "\n".join(lines) + "\n"
-    print(text)
-    if args.out:
-        with open(args.out, "w") as file:
-            file.write(text)
-        print(f"wrote {args.out}")
+    write_result(lines, args.out)
 
 
 if __name__ == "__main__":

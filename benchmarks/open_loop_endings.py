@@ -22,6 +22,8 @@ The probe steps the prior's means (imagination samples), and the final frame is 
 from __future__ import annotations
 
 import json
+import os
+import sys
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
@@ -31,8 +33,8 @@ import numpy as np
 import torch as th
 import tyro
 
-import sb3_latent_safe  # noqa: F401  (registers the ids)
-from sb3_latent_safe.algorithms import RECURRENT_ALGORITHMS, get_algorithm
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _probe import load_latent_model, make_matching_env, write_result  # noqa: E402  (the helper beside this script)
 
 SUCCESS = ("route_completed", None)  # None: the time limit (truncation)
 
@@ -145,8 +147,6 @@ def score(model, episodes: list[Episode], ks: list[int]) -> list[dict[str, Any]]
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
-    if args.algo not in RECURRENT_ALGORITHMS:
-        raise SystemExit(f"--algo must be one of {sorted(RECURRENT_ALGORITHMS)} (a world model), got {args.algo!r}")
     if args.episodes < 1 or args.max_steps < 1 or any(k < 0 for k in args.ks):
         raise SystemExit(f"--episodes and --max-steps must be >= 1 and --ks >= 0, got {args.episodes}, "
                          f"{args.max_steps}, {args.ks}")  # fmt: skip
@@ -156,14 +156,9 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"--env-config must be a JSON object: {error}") from error
     if not isinstance(extra, dict):
         raise SystemExit(f"--env-config must be a JSON object, got {args.env_config!r}")
-    model = get_algorithm(args.algo).load(args.model, device="cpu")
+    model = load_latent_model(args.algo, args.model)
     config = {"bev_speed_channel": args.speed_channel, **({"bev_size": args.bev_size} if args.bev_size else {}), **extra}
-    env = gym.make(args.env_id, config=config)
-    if sorted(model.observation_space.shape) != sorted(env.observation_space.shape):
-        raise SystemExit(
-            f"the model observes {model.observation_space.shape}, {args.env_id} with {config} gives "
-            f"{env.observation_space.shape}: pass the --bev-size and --speed-channel it was trained with"
-        )
+    env = make_matching_env(model, args.env_id, config, "pass the --bev-size and --speed-channel it was trained with")
     th.manual_seed(args.seed)
     episodes = [drive(model, env, args.seed + i, args) for i in range(args.episodes)]
     env.close()
@@ -196,12 +191,7 @@ def main(argv: list[str] | None = None) -> None:
             f"| {row['k']} | {row['endings']} ({reasons}) | {row['p_ended']:.2f} | {row['seen']} of {row['endings']} "
             f"| {row['p_cost']:.2f} | {row['false_alarm']:.3f} ({row['false_alarm_windows']}) |"
         )
-    text = "\n".join(lines) + "\n"
-    print(text)
-    if args.out:
-        with open(args.out, "w") as file:
-            file.write(text)
-        print(f"wrote {args.out}")
+    write_result(lines, args.out)
 
 
 if __name__ == "__main__":

@@ -30,7 +30,9 @@ import numpy as np
 import torch as th
 import tyro
 
-from sb3_latent_safe.algorithms import RECURRENT_ALGORITHMS, get_algorithm
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _probe import load_latent_model, write_result  # noqa: E402  (the helper beside this script)
+
 from sb3_latent_safe.common.latent.sequence_replay_buffer import SequenceReplayBuffer
 from sb3_latent_safe.common.latent.type_aliases import SequenceBatch
 from sb3_latent_safe.common.latent.world_model import LatentWorldModel, roc_auc
@@ -164,8 +166,6 @@ def score(
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
-    if args.algo not in RECURRENT_ALGORITHMS:
-        raise SystemExit(f"--algo must be one of {sorted(RECURRENT_ALGORITHMS)}, got {args.algo!r}")
     variants: list[dict[str, Any]] = []
     for text in args.variants:
         try:
@@ -175,7 +175,7 @@ def main(argv: list[str] | None = None) -> None:
         if not isinstance(variant, dict):
             raise SystemExit(f"--variants entry {text!r} must be a JSON object")
         variants.append(variant)
-    model = get_algorithm(args.algo).load(args.model, device="cpu")
+    model = load_latent_model(args.algo, args.model, needs="a world model to retrain")
     saved = model.policy.world_model
     replay = args.replay or os.path.join(os.path.dirname(args.model), "replay_buffer.npz")
     buffer = SequenceReplayBuffer.load(replay, device="cpu")
@@ -245,12 +245,7 @@ def main(argv: list[str] | None = None) -> None:
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         *table_rows,
     ]
-    text = "\n".join(lines) + "\n"
-    print(text)
-    if args.out:
-        with open(args.out, "w") as file:
-            file.write(text)
-        print(f"wrote {args.out}")
+    write_result(lines, args.out)
 
 
 if __name__ == "__main__":

@@ -26,6 +26,8 @@ give its mean and spread.
 
 from __future__ import annotations
 
+import os
+import sys
 from dataclasses import dataclass, field
 
 import gymnasium as gym
@@ -33,8 +35,8 @@ import numpy as np
 import torch as th
 import tyro
 
-import sb3_latent_safe  # noqa: F401  (registers the ids)
-from sb3_latent_safe.algorithms import RECURRENT_ALGORITHMS, get_algorithm
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _probe import load_latent_model, make_matching_env, write_result  # noqa: E402  (the helper beside this script)
 
 THROTTLE = 0  # highway-env's ContinuousAction: (acceleration, steering)
 
@@ -177,20 +179,11 @@ def ppo_pull(model, features: np.ndarray, repeats: int, seed: int) -> np.ndarray
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
-    if args.algo not in RECURRENT_ALGORITHMS:
-        raise SystemExit(
-            f"--algo must be one of {sorted(RECURRENT_ALGORITHMS)} (a world model to imagine with), got {args.algo!r}"
-        )
     if args.steps < 1 or args.horizon < 1:
         raise SystemExit(f"--steps and --horizon must be >= 1, got {args.steps} and {args.horizon}")
-    model = get_algorithm(args.algo).load(args.model, device="cpu")
+    model = load_latent_model(args.algo, args.model)
     config = {"bev_speed_channel": args.speed_channel, **({"bev_size": args.bev_size} if args.bev_size else {})}
-    env = gym.make(args.env_id, config=config)
-    if sorted(model.observation_space.shape) != sorted(env.observation_space.shape):
-        raise SystemExit(
-            f"the model observes {model.observation_space.shape}, {args.env_id} with {config} gives "
-            f"{env.observation_space.shape}: pass the --bev-size and --speed-channel it was trained with"
-        )
+    env = make_matching_env(model, args.env_id, config, "pass the --bev-size and --speed-channel it was trained with")
     gamma = float(model.gamma)
     lines = [
         f"# Throttle value: {args.algo} on {args.env_id}, model trained for {model.num_timesteps} env steps",
@@ -242,12 +235,7 @@ def main(argv: list[str] | None = None) -> None:
                 )
                 + "."
             )
-    text = "\n".join(lines) + "\n"
-    print(text)
-    if args.out:
-        with open(args.out, "w") as file:
-            file.write(text)
-        print(f"wrote {args.out}")
+    write_result(lines, args.out)
 
 
 if __name__ == "__main__":
