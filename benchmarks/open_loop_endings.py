@@ -77,28 +77,27 @@ class Episode:
     stochs: np.ndarray  # (n + 1, S)
     actions: np.ndarray  # (n, A): a_0 .. a_{n-1}
     reason: str | None  # termination reason of the last step (None: time limit or max_steps)
-    final_cost: float
 
 
 def drive(model, env: gym.Env, seed: int, args: Args) -> Episode:
     obs, _ = env.reset(seed=seed)
     state, start = None, np.ones(1, dtype=bool)
     beliefs, stochs, actions = [], [], []
-    reason, cost, done = None, 0.0, False
+    reason, done = None, False
     for _ in range(args.max_steps):
         action, state = model.predict(obs[None], state=state, episode_start=start, deterministic=args.deterministic)
         beliefs.append(state[0][0]), stochs.append(state[1][0]), actions.append(action[0])
         start = np.zeros(1, dtype=bool)
         obs, _, terminated, truncated, info = env.step(action[0])
         if terminated or truncated:
-            reason, cost, done = info.get("termination_reason") if terminated else None, float(info["cost"]), True
+            reason, done = info.get("termination_reason") if terminated else None, True
             break
     if done:  # filter the final frame too: the posterior there is the k = 0 row
         _, state = model.predict(obs[None], state=state, episode_start=start, deterministic=True)
         beliefs.append(state[0][0]), stochs.append(state[1][0])
     else:
         actions = actions[:-1]  # no final frame filtered: the episode has n = len(beliefs) - 1 scored steps
-    return Episode(np.array(beliefs), np.array(stochs), np.array(actions), reason, cost)
+    return Episode(np.array(beliefs), np.array(stochs), np.array(actions), reason)
 
 
 @th.no_grad()

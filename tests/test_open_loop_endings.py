@@ -32,7 +32,6 @@ def test_the_prior_is_stepped_along_the_recorded_actions(untrained_model):
         stochs=rng.normal(size=(4, s)).astype(np.float32),
         actions=rng.uniform(-1, 1, size=(3, a)).astype(np.float32),
         reason="collision",
-        final_cost=1.0,
     )
     p_end, p_cost = open_loop_endings.open_loop(model, episode, 2, 3)
     with th.no_grad():  # by hand: from the posterior of frame 1, the prior along a_1 and a_2
@@ -61,7 +60,6 @@ def test_only_failure_endings_are_scored_and_every_window_is_a_false_alarm_candi
             rng.normal(size=(n + 1, wm.config.state_size)).astype(np.float32),
             rng.uniform(-1, 1, size=(n, 2)).astype(np.float32),
             reason,
-            0.0,
         )
 
     rows = open_loop_endings.score(model, [episode(6, "off_route"), episode(5, None), episode(2, "collision")], [0, 3])
