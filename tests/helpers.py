@@ -125,3 +125,14 @@ def lanekeep(n_envs: int = 1, seed: int = 0, config: dict | None = None, vec_env
         env_kwargs=dict(config=config or SMALL_FRAMES),
         vec_env_cls=vec_env_cls,
     )
+
+
+def save_untrained_latent(path) -> None:
+    """An untrained tiny LatentSWPPO on 32 px LaneKeep frames, saved at ``path`` (the latent-model probes' tests)."""
+    import gymnasium as gym
+
+    from sb3_latent_safe.latent_swppo import LatentSWPPO
+
+    env = gym.make("SafeBEV-LaneKeep-v0", config={"bev_size": 32})
+    LatentSWPPO("BEVPolicy", env, seed=0, **tiny_latent()).save(path)
+    env.close()

@@ -1,12 +1,11 @@
 """``benchmarks/open_loop_endings.py``: the prior's view of the last steps before a failure ending, scored along the
 actions really taken, on a model whose ending the test knows."""
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
 from benchmark_scripts import load
-from helpers import tiny_latent
+from helpers import save_untrained_latent
 
 from sb3_latent_safe.latent_swppo import LatentSWPPO
 
@@ -15,10 +14,8 @@ open_loop_endings = load("open_loop_endings")
 
 @pytest.fixture
 def untrained_model(tmp_path):
-    env = gym.make("SafeBEV-LaneKeep-v0", config={"bev_size": 32})
     path = tmp_path / "model.zip"
-    LatentSWPPO("BEVPolicy", env, seed=0, **tiny_latent()).save(path)
-    env.close()
+    save_untrained_latent(path)
     return path
 
 

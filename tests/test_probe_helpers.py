@@ -1,9 +1,8 @@
 """``benchmarks/_probe.py``: what the latent-model probes share (model loading, the env check, the written result)."""
 
-import gymnasium as gym
 import pytest
 from benchmark_scripts import load
-from helpers import tiny_latent
+from helpers import save_untrained_latent
 
 from sb3_latent_safe.latent_swppo import LatentSWPPO
 
@@ -12,10 +11,8 @@ probe = load("_probe")
 
 @pytest.fixture
 def untrained_model(tmp_path):
-    env = gym.make("SafeBEV-LaneKeep-v0", config={"bev_size": 32})
     path = tmp_path / "model.zip"
-    LatentSWPPO("BEVPolicy", env, seed=0, **tiny_latent()).save(path)
-    env.close()
+    save_untrained_latent(path)
     return path
 
 

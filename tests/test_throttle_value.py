@@ -1,13 +1,10 @@
 """``benchmarks/throttle_value.py``: the real H-step returns it compares with imagination, the throttle shift, and a run
 on an untrained model that writes one row per shift and the PPO term's pull."""
 
-import gymnasium as gym
 import numpy as np
 import pytest
 from benchmark_scripts import load
-from helpers import tiny_latent
-
-from sb3_latent_safe.latent_swppo import LatentSWPPO
+from helpers import save_untrained_latent
 
 throttle_value = load("throttle_value")
 
@@ -33,10 +30,8 @@ def test_the_shift_moves_the_throttle_only_and_stays_inside_the_bounds():
 @pytest.fixture
 def untrained_model(tmp_path):
     """An untrained LatentSWPPO on 32 px LaneKeep frames, saved; its path."""
-    env = gym.make("SafeBEV-LaneKeep-v0", config={"bev_size": 32})
     path = tmp_path / "model.zip"
-    LatentSWPPO("BEVPolicy", env, seed=0, **tiny_latent()).save(path)
-    env.close()
+    save_untrained_latent(path)
     return path
 
 
