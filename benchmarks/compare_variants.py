@@ -40,6 +40,9 @@ class Args:
     """the env of both folders' runs"""
     steps: tuple[int, ...] = (5000, 8000, 10_000, 12_000, 15_000, 20_000, 25_000, 30_000)
     """env steps to read the curves at (a row must sit exactly there)"""
+    until: int = 0
+    """read both folders' runs only up to this many env steps (0: all): finals and collapse checks then compare runs
+    of one length when one of them stopped early"""
     reference_algo: str = "ppo"
     """the algorithm whose mean final return is the target (read from the baseline folder)"""
     out: str = ""
@@ -53,6 +56,14 @@ def parse_args(argv: list[str] | None = None) -> Args:
 def seed_curves(folder: str, algo: str, env_id: str) -> dict[int, dict[str, np.ndarray]]:
     """seed -> the learning-curve columns of ``algo`` in ``folder`` (empty if it has no such run)."""
     return lc.curves(lc.all_rows(folder), env_id).get(algo, {})
+
+
+def truncated(curve: dict[str, np.ndarray], until: int) -> dict[str, np.ndarray]:
+    """The rows of ``curve`` up to ``until`` env steps (all of them for 0)."""
+    if not until:
+        return curve
+    keep = curve["env_steps"] <= until
+    return {key: values[keep] for key, values in curve.items()}
 
 
 def multipliers(folder: str, algo: str, env_id: str, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -84,8 +95,8 @@ def _fmt(value: float, digits: int) -> str:
 
 
 def main(args: Args) -> str:
-    variant = seed_curves(args.variant, args.algo, args.env_id)
-    baseline = seed_curves(args.baseline, args.algo, args.env_id)
+    variant = {k: truncated(c, args.until) for k, c in seed_curves(args.variant, args.algo, args.env_id).items()}
+    baseline = {k: truncated(c, args.until) for k, c in seed_curves(args.baseline, args.algo, args.env_id).items()}
     seeds = sorted(set(variant) & set(baseline))
     if not seeds:
         raise SystemExit(
@@ -97,7 +108,7 @@ def main(args: Args) -> str:
     command = (
         f"python benchmarks/compare_variants.py --variant {os.path.relpath(args.variant)} --baseline "
         f"{os.path.relpath(args.baseline)} --algo {args.algo} --env-id {args.env_id} "
-        f"--steps {' '.join(map(str, args.steps))} --reference-algo {args.reference_algo}"
+        f"--steps {' '.join(map(str, args.steps))} --until {args.until} --reference-algo {args.reference_algo}"
         + (f" --out {os.path.relpath(args.out)}" if args.out else "")
     )
     window = lc.COLLAPSE_WINDOW
@@ -148,21 +159,32 @@ def main(args: Args) -> str:
             lines.append(f"| {step} | {len(means[step])} | {var_mean:.1f} | {base_mean:.1f} | {reached} |")
     lines += [
         "",
-        f"Collapse check of each run at its last row (final = rows in the last {lc.FINAL_FRACTION:.0%} of its steps; "
+        f"Collapse check of each run at its last row{f' up to {args.until} env steps' if args.until else ''} (final = "
+        f"rows in the last {lc.FINAL_FRACTION:.0%} of its steps; CostRate = its last row's; "
         f"collapsed = final < {lc.COLLAPSE_FRACTION} x best trailing-{window} window):",
         "",
-        "| seed | folder | env steps | final | best (at) | final / best | collapsed |",
-        "|---|---|---|---|---|---|---|",
+        "| seed | folder | env steps | final | best (at) | final / best | collapsed | CostRate |",
+        "|---|---|---|---|---|---|---|---|",
     ]
+    finals: dict[str, list[tuple[float, float]]] = {"variant": [], "baseline": []}
     for seed in seeds:
         for name, data in (("variant", variant), ("baseline", baseline)):
             check = lc.stability(data[seed])
             verdict = "-" if check["collapsed"] is None else "yes" if check["collapsed"] else "no"
+            cost_rate = float(data[seed]["cost_rate"][-1])
+            finals[name].append((check["final"], cost_rate))
             lines.append(
                 f"| {seed} | {name} | {int(data[seed]['env_steps'][-1])} | {check['final']:.1f} | "
                 f"{_fmt(check['best'], 1)} ({_fmt(check['best_at'], 0)}) | {_fmt(check['final'] / check['best'], 2)} | "
-                f"{verdict} |"
+                f"{verdict} | {cost_rate:.3f} |"
             )
+    lines.append("")
+    for name, values in finals.items():
+        final, cost_rate = np.array(values).T
+        lines.append(
+            f"- {name}: mean final {final.mean():.1f} ± {final.std():.1f}, mean CostRate {cost_rate.mean():.3f} "
+            f"(seeds {', '.join(map(str, seeds))}; ± = std over seeds)"
+        )
     return write_result(lines, args.out)
 
 

@@ -52,9 +52,9 @@ def test_each_run_gets_the_collapse_verdict_of_learning_curves_stability(tmp_pat
     write_run(baseline, "latent_swppo", 0, rising[:10] + [20.0] * 10)  # rises to 100, then drops to 20
     text = compare.main(compare.Args(variant=variant, baseline=baseline, steps=(5000,)))
     # final = rows at >= 9000 (180, 190, 200); best trailing-1500 = rows 8500-10000 (170-200): 190 / 185
-    assert "| 0 | variant | 10000 | 190.0 | 185.0 (10000) | 1.03 | no |" in text
+    assert "| 0 | variant | 10000 | 190.0 | 185.0 (10000) | 1.03 | no | 0.100 |" in text
     # best trailing-1500 = rows 3500-5000 (70-100): 85 at 5000; final 20: 0.24, collapsed
-    assert "| 0 | baseline | 10000 | 20.0 | 85.0 (5000) | 0.24 | yes |" in text
+    assert "| 0 | baseline | 10000 | 20.0 | 85.0 (5000) | 0.24 | yes | 0.100 |" in text
     check = lc.stability(lc.curves(lc.all_rows(baseline), ENV)["latent_swppo"][0])
     assert check["collapsed"] and check["best"] == 85.0
 
@@ -65,3 +65,17 @@ def test_folders_without_a_common_seed_are_refused_with_what_each_holds(tmp_path
     write_run(baseline, "latent_swppo", 0, [1.0, 2.0])
     with pytest.raises(SystemExit, match=r"no seed of latent_swppo on SafeBEV-TrainMix-v0 in both .*\[1\].*\[0\]"):
         compare.main(compare.Args(variant=variant, baseline=baseline))
+
+
+def test_until_reads_both_folders_at_one_length(tmp_path):
+    variant, baseline = str(tmp_path / "variant"), str(tmp_path / "baseline")
+    write_run(variant, "latent_swppo", 0, [float(r) for r in range(10, 110, 10)], cost_rate=0.05)  # to 5000
+    write_run(baseline, "latent_swppo", 0, [50.0] * 10 + [500.0] * 10)  # to 10000, far better after 5000
+    whole = compare.main(compare.Args(variant=variant, baseline=baseline, steps=(5000,)))
+    assert "| 0 | baseline | 10000 | 500.0 |" in whole
+    cut = compare.main(compare.Args(variant=variant, baseline=baseline, steps=(5000,), until=5000))
+    # final = rows at >= 4500: the variant's 90 and 100, the baseline's 50 and 50
+    assert "| 0 | variant | 5000 | 95.0 |" in cut and "| 0 | baseline | 5000 | 50.0 |" in cut
+    assert "- variant: mean final 95.0 ± 0.0, mean CostRate 0.050" in cut
+    assert "- baseline: mean final 50.0 ± 0.0, mean CostRate 0.100" in cut
+    assert "--until 5000" in cut and "up to 5000 env steps" in cut
