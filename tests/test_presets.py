@@ -195,7 +195,7 @@ def test_trainmix_benchmark_preset_is_what_the_committed_trainmix_runs_trained_w
     monkeypatch.syspath_prepend(BENCHMARKS)
     monkeypatch.setattr(sys, "argv", ["learning_curves.py"])
     learning_curves = importlib.import_module("learning_curves")
-    runs = pathlib.Path(BENCHMARKS) / "results" / "learning_curves_30k_lag" / "runs"
+    runs = pathlib.Path(BENCHMARKS) / "results" / "learning_curves_30k_kp" / "runs"
     commands = sorted(runs.glob("latent_swppo_*.commands.txt"))
     assert commands
     for path in commands:

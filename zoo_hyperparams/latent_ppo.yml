@@ -37,6 +37,7 @@ default: &latent_cpu
   learning_rate: 0.0001
   ent_coef: 0.0
   cost_rate_limit: 0.02
+  lagrangian_kp: 10.0  # the PI form of the multiplier (docs/latent_swppo_results.md, 2026-12-24)
   buffer_size: 50000
   barrier_coef: 0.0
   eta: 0.1

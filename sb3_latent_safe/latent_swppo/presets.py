@@ -14,10 +14,11 @@ limit). The action distribution and slow critic are LatentSWPPO's defaults (``be
 
 ``TRAINMIX_BENCHMARK`` is the configuration of the TrainMix learning curves (``benchmarks/learning_curves.py``'s
 default ``--latent-kwargs``, for LatentSWPPO and LatentPPO alike; results in
-``benchmarks/results/learning_curves_30k_lag/``): 64 px frames with the speed channel, a four-layer encoder and the
+``benchmarks/results/learning_curves_30k_kp/``): 64 px frames with the speed channel, a four-layer encoder and the
 quick preset's schedule at half its world-model updates (60 per 100 real steps, an actor update after every third:
 at 64 px the 120 would make 30k env steps about 5 h per seed), learning rate 1e-4, per-minibatch advantages, the
-Lagrangian at a cost rate of 0.02, and in training only the exploring start speeds and the discounted completion
+Lagrangian at a cost rate of 0.02 in its PI form (``lagrangian_kp`` 10: the price of the imagined cost rises at once
+with the real cost rate instead of waiting for the integral; docs/latent_swppo_results.md, 2026-12-24), and in training only the exploring start speeds and the discounted completion
 term (:attr:`Preset.train_env_config`; ``benchmarks/learning_curves.py`` takes the env parts as ``--env-config``
 and ``--train-env-config``, spelled out in the runs' commands). Its cost head is unweighted (``cost_pos_weight``
 1): at 10 the agents crawled or braked to a stop, on LaneKeep (3 of 4 seeds) and on TrainMix (seed 0, final return
@@ -27,7 +28,9 @@ Lagrangian, on the scenarios' own reward and starts without the speed channel: t
 ``benchmarks/results/learning_curves_30k_cpw1/`` and older, and the configuration that the speed figures of
 ``benchmarks/results/throughput.md`` and ``latent_profile.md`` are measured at (``collect_interval`` 20,
 ``policy_update_interval`` 1, ``learning_rate`` 3e-5, ``advantage_scale`` "percentile", ``cost_rate_limit`` None as
-``--latent-kwargs`` give it back).
+``--latent-kwargs`` give it back). Until 2026-12-24 the multiplier was the plain dual ascent (``lagrangian_kp`` 0):
+the runs in ``benchmarks/results/learning_curves_30k_lag/`` and older, whose commands give it back with
+``"lagrangian_kp": 0`` added to their ``--latent-kwargs``.
 """
 
 from __future__ import annotations
@@ -142,6 +145,8 @@ TRAINMIX_BENCHMARK = Preset(
         policy_kwargs=dict(net_arch=[64, 64]),
         barrier_kwargs=dict(net_arch=[64, 64]),
         cost_rate_limit=0.02,
+        # the PI form: on seeds 0-2 it priced the early cost bursts at once (learning_curves_30k_kp)
+        lagrangian_kp=10.0,
     ),
     train_env_config={"reward_completion_discount": 0.99, "start_speed_range": [0.3, 1.3]},
 )
