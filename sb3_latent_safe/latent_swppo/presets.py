@@ -18,9 +18,10 @@ default ``--latent-kwargs``, for LatentSWPPO and LatentPPO alike; results in
 quick preset's schedule at half its world-model updates (60 per 100 real steps, an actor update after every third:
 at 64 px the 120 would make 30k env steps about 5 h per seed), learning rate 1e-4, per-minibatch advantages, the
 Lagrangian at a cost rate of 0.02 in its PI form (``lagrangian_kp`` 10: the price of the imagined cost rises at once
-with the real cost rate instead of waiting for the integral; docs/latent_swppo_results.md, 2026-12-24), and in training only the exploring start speeds and the discounted completion
-term (:attr:`Preset.train_env_config`; ``benchmarks/learning_curves.py`` takes the env parts as ``--env-config``
-and ``--train-env-config``, spelled out in the runs' commands). Its cost head is unweighted (``cost_pos_weight``
+with the real cost rate instead of waiting for the integral; docs/latent_swppo_results.md, 2026-12-24), and in
+training only the exploring start speeds and the discounted completion term (:attr:`Preset.train_env_config`;
+``benchmarks/learning_curves.py`` takes the env parts as ``--env-config`` and ``--train-env-config``, spelled out in
+the runs' commands). Its cost head is unweighted (``cost_pos_weight``
 1): at 10 the agents crawled or braked to a stop, on LaneKeep (3 of 4 seeds) and on TrainMix (seed 0, final return
 20.8 against 52.4 at 1; docs/latent_swppo_results.md, "Safety on LaneKeep"). Until 2026-12-18 it was 20 world-model updates
 per 100 steps, each followed by an actor update, at learning rate 3e-5 with the percentile advantage scale, no
