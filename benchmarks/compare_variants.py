@@ -74,13 +74,13 @@ def multipliers(folder: str, algo: str, env_id: str, seed: int) -> tuple[np.ndar
     return np.array([int(r["env_steps"]) for r in rows]), np.array([float(r[MULTIPLIER]) for r in rows])
 
 
-def at_step(curve: dict[str, np.ndarray], step: int) -> dict[str, float] | None:
-    """Trailing return and CostRate of the row at exactly ``step``; None if the run has no such row."""
+def at_step(curve: dict[str, np.ndarray], trailing: np.ndarray, step: int) -> dict[str, float] | None:
+    """Trailing return (``trailing``, the curve's ``trailing_mean``) and CostRate of the row at exactly ``step``; None
+    if the run has no such row."""
     rows = np.flatnonzero(curve["env_steps"] == step)
     if not len(rows):
         return None
     i = int(rows[0])
-    trailing = lc.trailing_mean(curve, "ep_return_mean", lc.COLLAPSE_WINDOW)
     return dict(ret=float(trailing[i]), cost_rate=float(curve["cost_rate"][i]))
 
 
@@ -131,8 +131,10 @@ def main(args: Args) -> str:
     for seed in seeds:
         var_mult = multipliers(args.variant, args.algo, args.env_id, seed)
         base_mult = multipliers(args.baseline, args.algo, args.env_id, seed)
+        var_trailing, base_trailing = (lc.trailing_mean(c[seed], "ep_return_mean", window) for c in (variant, baseline))
         for step in args.steps:
-            var, base = at_step(variant[seed], step), at_step(baseline[seed], step)
+            var = at_step(variant[seed], var_trailing, step)
+            base = at_step(baseline[seed], base_trailing, step)
             if var is None:
                 continue
             base = base or dict(ret=np.nan, cost_rate=np.nan)
