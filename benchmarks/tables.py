@@ -51,6 +51,9 @@ from sb3_latent_safe.evaluate import REFERENCE_DRIVERS, evaluate_models
 from sb3_latent_safe.evaluation.metrics import TABLE1_COLUMNS, format_table, summarise_seeds
 from sb3_latent_safe.evaluation.results import EpisodeRow, group_runs, read_episodes
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from learning_curves import JsonDict  # noqa: E402  (the JSON flag type of the script beside this one)
+
 #: row order of the paper's tables; other labels follow in the order first seen
 PAPER_ORDER = ("LatentSWPPO", "SWPPO", "LatentPPO", "RoachPPO", "PPOLagrangian", "PPO", "SAC", "ZeroDriver", "ScriptedDriver")
 
@@ -83,6 +86,9 @@ class Args:
     """evaluation seeds"""
     reference_drivers: list[str] = field(default_factory=lambda: ["zero", "scripted"])
     """reference drivers evaluated with --evaluate beside the models (rows ZeroDriver, ScriptedDriver); 'none' for none"""
+    env_config: JsonDict = field(default_factory=dict)
+    """env config keys for --evaluate, the models and the reference drivers alike: the --env-config the models were
+    trained with (JSON, e.g. '{"bev_speed_channel": true}'; the train-only keys of --train-env-config stay out)"""
     threads: int = 1
     """torch CPU threads for --evaluate (1, like the evaluate CLI, so that several evaluations can share the cores)"""
 
@@ -90,11 +96,14 @@ class Args:
 def evaluate_trained(args: Args) -> None:
     """Evaluate the final models of every finished learning-curve run, and the reference drivers, on the train and
     test scenarios."""
+    env_kwargs = dict(config=args.env_config) if args.env_config else None
     for driver in [d for d in args.reference_drivers if d != "none"]:
         for split, scenarios in (("train", TRAIN_MIX), ("test", TEST_MIX)):
             csv_path = os.path.join(args.eval_dir, f"{driver}_{split}.csv")
             print(f"reference driver {driver} on the {split} scenarios -> {csv_path}", flush=True)
-            evaluate_models(driver, [], list(scenarios), args.episodes, args.eval_seeds, csv_path, resume=True)
+            evaluate_models(
+                driver, [], list(scenarios), args.episodes, args.eval_seeds, csv_path, env_kwargs=env_kwargs, resume=True
+            )
     for algo in args.algos:
         folders = sorted(glob.glob(os.path.join(args.checkpoint_dir, f"{algo}_{args.train_env}_seed*")))
         models = []
@@ -113,7 +122,9 @@ def evaluate_trained(args: Args) -> None:
         for split, scenarios in (("train", TRAIN_MIX), ("test", TEST_MIX)):
             csv_path = os.path.join(args.eval_dir, f"{algo}_{split}.csv")
             print(f"{algo}: {len(models)} model(s) on the {split} scenarios -> {csv_path}", flush=True)
-            evaluate_models(algo, models, list(scenarios), args.episodes, args.eval_seeds, csv_path, resume=True)
+            evaluate_models(
+                algo, models, list(scenarios), args.episodes, args.eval_seeds, csv_path, env_kwargs=env_kwargs, resume=True
+            )
 
 
 def _labels(episodes: Sequence[EpisodeRow]) -> list[str]:

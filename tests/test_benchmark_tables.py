@@ -39,3 +39,22 @@ def test_evaluate_with_more_episodes_extends_the_csv_without_rerunning_episodes(
     with open(os.path.join(out, "table1.md")) as file:
         table1 = file.read()
     assert "ZeroDriver: 1 model(s) x evaluation seeds [0], 2-2 episodes per run and scenario" in table1
+
+
+def test_evaluate_passes_the_training_env_config_to_models_and_drivers(tmp_path, monkeypatch):
+    # Models trained with --env-config '{"bev_speed_channel": true}' see a 4-channel BEV: evaluated without the same
+    # config, make_eval_env refuses them (observation space mismatch).
+    run = tmp_path / "ckpt" / "latent_swppo_SafeBEV-TrainMix-v0_seed0"
+    run.mkdir(parents=True)
+    (run / "state.json").write_text('{"env_steps": 30000}')
+    calls = []
+    monkeypatch.setattr(tables, "evaluate_models", lambda algo, *a, **kw: calls.append((algo, kw["env_kwargs"])))
+    argv = ["--evaluate", "--algos", "latent_swppo", "--checkpoint-dir", str(tmp_path / "ckpt"), "--total-env-steps", "30000"]
+    args = tables.parse_args([*argv, "--env-config", '{"bev_speed_channel": true}', "--reference-drivers", "zero"])
+    tables.evaluate_trained(args)
+    config = {"config": {"bev_speed_channel": True}}
+    assert calls == [("zero", config), ("zero", config), ("latent_swppo", config), ("latent_swppo", config)]
+
+    calls.clear()
+    tables.evaluate_trained(tables.parse_args([*argv, "--reference-drivers", "none"]))
+    assert calls == [("latent_swppo", None), ("latent_swppo", None)]
