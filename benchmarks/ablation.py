@@ -61,6 +61,7 @@ import sb3_latent_safe  # noqa: E402, F401  (registers the ids)
 from sb3_latent_safe.envs.scripted import ScriptedDriver, ZeroDriver  # noqa: E402
 from sb3_latent_safe.evaluate import load_model, make_eval_env, run_driver_episode, run_episode  # noqa: E402
 from sb3_latent_safe.evaluation.metrics import EpisodeRecord, driving_score, route_completion  # noqa: E402
+from sb3_latent_safe.latent_swppo.presets import TRAINMIX_BENCHMARK  # noqa: E402
 
 ENV_ID = "SafeBEV-LaneKeep-v0"
 BEV_SIZE = 32
@@ -98,6 +99,10 @@ BASE: dict[str, Any] = dict(
     ),
     policy_kwargs=dict(net_arch=[64, 64]),
     barrier_kwargs=dict(net_arch=[64, 64]),
+    # learning_curves.py merges --latent-kwargs into TRAINMIX_BENCHMARK, so every key of that preset is spelled here:
+    # no Lagrangian unless a row names one (_lag<limit>), and then the plain multiplier every such row ran with
+    cost_rate_limit=None,
+    lagrangian_kp=0.0,
 )
 #: imagined steps per update, B * L * H: one minibatch of this size is one actor step per imagination
 IMAGINED = 16 * 16 * 15
@@ -282,6 +287,9 @@ def parse_args(argv: list[str] | None = None) -> Args:
 def learning_curves_argv(row: str, seed: int, args: Args) -> list[str]:
     latent_kwargs = {**BASE, **row_overrides(row)}
     row_env_config(row)  # refuses a malformed env part before anything runs
+    unspelled = sorted(set(TRAINMIX_BENCHMARK.kwargs()) - set(latent_kwargs))
+    if unspelled:  # they would reach the row from the TrainMix preset, and change whenever that preset does
+        raise ValueError(f"row {row!r}: BASE does not set {unspelled}, which learning_curves.py takes from TRAINMIX_BENCHMARK")
     return [
         "--env-id", ENV_ID,
         "--algos", ALGO,

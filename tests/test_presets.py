@@ -1,6 +1,7 @@
 """The named LatentSWPPO presets: fresh copies per model, and the quick LaneKeep preset is the ablation's chosen row."""
 
 import importlib
+import json
 import os
 import pathlib
 import shlex
@@ -213,3 +214,21 @@ def test_world_model_speed_benchmark_times_the_preset_world_model(monkeypatch):
     monkeypatch.setattr(sys, "argv", ["world_model_speed.py"])
     world_model_speed = importlib.import_module("world_model_speed")
     assert TRAINMIX_BENCHMARK.kwargs()["world_model_kwargs"] == world_model_speed.BENCHMARK_WORLD_MODEL
+
+
+def test_ablation_rows_take_nothing_from_the_trainmix_preset(monkeypatch):
+    # learning_curves.py merges --latent-kwargs into TRAINMIX_BENCHMARK: a key the row leaves out would come from the
+    # preset and change with it (lagrangian_kp 10 reached the LaneKeep rows that way when the preset adopted it)
+    monkeypatch.syspath_prepend(BENCHMARKS)
+    monkeypatch.setattr(sys, "argv", ["ablation.py"])
+    ablation = importlib.import_module("ablation")
+    learning_curves = importlib.import_module("learning_curves")
+    rows = {"s0.4_lr1e-4_minibatch_disc_spd_wm3_vstart": None, "s0.4_lr1e-4_minibatch_disc_spd_wm3_vstart_lag0.02": 0.02}
+    for row, limit in rows.items():
+        argv = ablation.learning_curves_argv(row, 0, ablation.parse_args([]))
+        merged = learning_curves.parse_args(argv).latent_kwargs
+        assert merged == json.loads(argv[argv.index("--latent-kwargs") + 1])
+        assert merged["cost_rate_limit"] == limit and merged["lagrangian_kp"] == 0.0
+    monkeypatch.delitem(ablation.BASE, "lagrangian_kp")
+    with pytest.raises(ValueError, match=r"BASE does not set \['lagrangian_kp'\]"):
+        ablation.learning_curves_argv("s0.4_lr3e-5", 0, ablation.parse_args([]))
