@@ -97,6 +97,24 @@ def test_proportional_term_prices_a_rise_at_once_and_leaves_the_integral_as_dual
     assert model.cost_price == pytest.approx(max(0.0, 0.3 + lr * 0.3 - kp * 0.1))
 
 
+def test_upper_bound_stops_the_integral_and_the_price_and_lets_both_fall_at_once():
+    kp, lr, limit, bound = 4.0, 0.5, 0.1, 1.0
+    model = LatentSWPPO(
+        "BEVPolicy", lanekeep(), seed=0, cost_rate_limit=limit, lagrangian_lr=lr, lagrangian_kp=kp,
+        lagrangian_upper_bound=bound, **TINY,
+    )  # fmt: skip
+    model.learn(ONE_UPDATE)
+    model.lagrange_multiplier, n = 0.0, TINY["n_steps"]
+    _set_newest_costs(model, np.ones(n))  # a rate of 1, far above the limit: unbounded, lambda would reach 4.5
+    for _ in range(10):
+        logs = model._update_lagrange_multiplier()
+    assert model.lagrange_multiplier == bound == model.cost_price == logs["safety/cost_price"]
+    _set_newest_costs(model, np.zeros(n))  # under the limit: one update lowers both, no wound-up integral to undo
+    model._update_lagrange_multiplier()
+    assert model.lagrange_multiplier == pytest.approx(bound - lr * limit)
+    assert model.cost_price == pytest.approx(bound - lr * limit - kp * limit)
+
+
 def test_priced_reward_uses_the_proportional_price():
     model = LatentSWPPO("BEVPolicy", lanekeep(), seed=0, cost_rate_limit=0.0, lagrangian_kp=2.0, **TINY)
     model.learn(ONE_UPDATE)
@@ -156,14 +174,14 @@ def test_the_default_gain_logs_no_price_and_prices_at_the_multiplier():
 
 @pytest.mark.parametrize("algo", [LatentSWPPO, LatentPPO])
 def test_multiplier_survives_save_and_load(tmp_path, algo):
-    model = algo("BEVPolicy", lanekeep(), seed=0, cost_rate_limit=0.05, lagrangian_lr=0.3, **TINY)
+    model = algo("BEVPolicy", lanekeep(), seed=0, cost_rate_limit=0.05, lagrangian_lr=0.3, lagrangian_upper_bound=3.0, **TINY)
     model.learn(ONE_UPDATE)
     model.lagrange_multiplier, model._lagrange_proportional = 1.2345678901234567, -0.25
     model.save(tmp_path / "model.zip")
     loaded = algo.load(tmp_path / "model.zip", device="cpu")
     assert loaded.lagrange_multiplier == model.lagrange_multiplier
     assert loaded.cost_price == model.cost_price == pytest.approx(1.2345678901234567 - 0.25)
-    assert (loaded.cost_rate_limit, loaded.lagrangian_lr) == (0.05, 0.3)
+    assert (loaded.cost_rate_limit, loaded.lagrangian_lr, loaded.lagrangian_upper_bound) == (0.05, 0.3, 3.0)
 
 
 @pytest.mark.parametrize(
@@ -177,8 +195,16 @@ def test_multiplier_survives_save_and_load(tmp_path, algo):
         ("lagrangian_kp", -1.0),
         ("lagrangian_kp", float("inf")),
         ("initial_lagrangian", -0.5),
+        ("lagrangian_upper_bound", 0.0),
+        ("lagrangian_upper_bound", float("nan")),
+        ("lagrangian_upper_bound", "high"),
     ],
 )
 def test_bad_lagrangian_arguments_name_the_argument(name, value):
     with pytest.raises(ValueError, match=name):
         LatentSWPPO("BEVPolicy", lanekeep(), **{**TINY, name: value})
+
+
+def test_upper_bound_below_the_initial_multiplier_is_refused():
+    with pytest.raises(ValueError, match=r"lagrangian_upper_bound .* >= initial_lagrangian \(2.0\), got 1.0"):
+        LatentSWPPO("BEVPolicy", lanekeep(), initial_lagrangian=2.0, lagrangian_upper_bound=1.0, **TINY)

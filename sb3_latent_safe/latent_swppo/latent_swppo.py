@@ -192,6 +192,10 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         not only after the multiplier has integrated it (the PI Lagrangian of Stooke et al., 2020); ``lambda`` itself
         stays the dual-ascent integral
     :param initial_lagrangian: ``lambda`` before the first update (>= 0; default 0; PPOLagrangian's name and meaning)
+    :param lagrangian_upper_bound: the most one unit of imagined cost may cost (None, default: no bound; OmniSafe's
+        name). Both the integral ``lambda`` and the price stay in ``[0, bound]``: the integral stops growing there
+        (anti-windup), so a cost rate that stays above an unreachable limit cannot price driving out of the objective,
+        and once the rate falls the price falls with it at once. Not in the paper
     :param failure_cost_to_go: opt-in (default False; only with ``cost_rate_limit``). An imagined step that ends the
         episode with a cost is priced as entering an absorbing state that costs 1 per step from then on: its cost
         becomes ``P(c = 1) * (1 + (1 - cont) * gamma / (1 - gamma))``, ``cont`` the continuation head at the state
@@ -272,6 +276,7 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         lagrangian_lr: float = 0.2,
         lagrangian_kp: float = 0.0,
         initial_lagrangian: float = 0.0,
+        lagrangian_upper_bound: float | None = None,
         failure_cost_to_go: bool = False,
         _init_setup_model: bool = True,
     ):
@@ -332,6 +337,7 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
         self.lagrangian_lr = lagrangian_lr
         self.lagrangian_kp = lagrangian_kp
         self.initial_lagrangian = initial_lagrangian
+        self.lagrangian_upper_bound = lagrangian_upper_bound
         self.failure_cost_to_go = failure_cost_to_go
         #: the Lagrange multiplier on the imagined cost, the dual-ascent integral (stays at its initial value while
         #: ``cost_rate_limit`` is None); saved with the model
@@ -434,6 +440,13 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
                 isinstance(value, (int, float)) and np.isfinite(value) and value >= 0.0,
                 f"{name} must be a finite number >= 0, got {value!r}",
             )
+        bound = self.lagrangian_upper_bound
+        _check(
+            bound is None
+            or (isinstance(bound, (int, float)) and np.isfinite(bound) and bound > 0.0 and bound >= self.initial_lagrangian),
+            f"lagrangian_upper_bound must be None (no bound) or a finite number > 0 and >= initial_lagrangian "
+            f"({self.initial_lagrangian!r}), got {bound!r}",
+        )
         _check(
             isinstance(self.failure_cost_to_go, bool),
             f"failure_cost_to_go must be a bool, got {self.failure_cost_to_go!r}",
@@ -773,7 +786,7 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
             return {}
         rate = float(buffer.costs[newest_rows(buffer, length)].mean())
         error = rate - self.cost_rate_limit
-        self.lagrange_multiplier = max(0.0, self.lagrange_multiplier + self.lagrangian_lr * error)
+        self.lagrange_multiplier = self._bounded(self.lagrange_multiplier + self.lagrangian_lr * error)
         logs = {"safety/lagrange_multiplier": self.lagrange_multiplier, "safety/rollout_cost_rate": rate}
         if self.lagrangian_kp > 0.0:  # only then: the default's logs (and diagnostics columns) stay as they were
             self._lagrange_proportional = self.lagrangian_kp * error
@@ -783,8 +796,14 @@ class LatentSWPPO(CostAwareMixin, PersistenceMixin, InputCheckMixin, PPO):
     @property
     def cost_price(self) -> float:
         """What one unit of imagined cost costs in the imagined reward: ``max(0, lambda + lagrangian_kp * (rate -
-        limit))`` of the last update (``lambda`` itself with the default ``lagrangian_kp = 0``)."""
-        return max(0.0, self.lagrange_multiplier + self._lagrange_proportional)
+        limit))`` of the last update (``lambda`` itself with the default ``lagrangian_kp = 0``), at most
+        ``lagrangian_upper_bound``."""
+        return self._bounded(self.lagrange_multiplier + self._lagrange_proportional)
+
+    def _bounded(self, value: float) -> float:
+        """``value`` kept in ``[0, lagrangian_upper_bound]`` (no upper bound when that is None)."""
+        value = max(0.0, value)
+        return value if self.lagrangian_upper_bound is None else min(self.lagrangian_upper_bound, value)
 
     def _on_policy_model_error(self) -> dict[str, float]:
         """

@@ -42,6 +42,7 @@ SAFETY_PARAMETERS = frozenset(
         "lagrangian_kp",
         "lagrangian_kd",
         "initial_lagrangian",
+        "lagrangian_upper_bound",
         "failure_cost_to_go",
         "cost_vf_coef",
     }
