@@ -87,9 +87,10 @@ def spearman(x: np.ndarray, y: np.ndarray) -> float:
 def run_row(folder: str, algo: str, env_id: str, seed: int, from_steps: int, min_steps: int) -> dict | None:
     """One run's figures (see the module docstring); only ``steps`` for a run short of ``min_steps``; None when it
     has no multiplier logged."""
-    curve = lc.curves(lc.read_rows(lc.run_csv(folder, algo, env_id, seed)), env_id)[algo][seed]
+    curve_path = lc.run_csv(folder, algo, env_id, seed)
+    curve = lc.curves(lc.read_rows(curve_path), env_id)[algo][seed]
     steps = int(curve["env_steps"][-1])
-    diagnostics_path = lc.run_csv(folder, algo, env_id, seed).replace(".csv", ".diagnostics.csv")
+    diagnostics_path = curve_path.replace(".csv", ".diagnostics.csv")
     diagnostics = lc.read_rows(diagnostics_path)
     if not diagnostics or MULTIPLIER not in diagnostics[0]:
         return None
